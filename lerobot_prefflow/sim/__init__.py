@@ -1,0 +1,38 @@
+"""Simulated precision-insertion benchmark (MuJoCo + gymnasium) for PreferenceFlow.
+
+Importing this package registers the gym ids ``prefflow_insertion/<task>`` (task in ethernet, usb, sata,
+charger) without importing MuJoCo; the env module is loaded on ``gym.make``. The LeRobot ``EnvConfig``
+(``--env.type=prefflow_insertion``) lives in :mod:`lerobot_prefflow.sim.configuration`.
+"""
+
+from __future__ import annotations
+
+import gymnasium as gym
+
+from lerobot_prefflow.sim.tasks import SPLITS, TASKS
+
+# gymnasium namespaces cannot contain dots, so the namespace is the LeRobot env type rather than the module path;
+# the EnvConfig's ``package_name`` is this module, which ``create_envs`` imports to register them.
+GYM_NAMESPACE = "prefflow_insertion"
+DEFAULT_EPISODE_LENGTH = 300  # 10 s at 30 Hz
+
+
+def gym_id(task: str) -> str:
+    return f"{GYM_NAMESPACE}/{task}"
+
+
+def _register() -> None:
+    for task in TASKS:
+        if gym_id(task) not in gym.registry:
+            gym.register(
+                id=gym_id(task),
+                entry_point="lerobot_prefflow.sim.env:PrefFlowInsertionEnv",
+                max_episode_steps=DEFAULT_EPISODE_LENGTH,
+                kwargs={"task": task},
+                disable_env_checker=True,
+            )
+
+
+_register()
+
+__all__ = ["GYM_NAMESPACE", "DEFAULT_EPISODE_LENGTH", "SPLITS", "TASKS", "gym_id"]

@@ -1,0 +1,257 @@
+"""``PrefFlowInsertionEnv``: a MuJoCo precision-insertion gymnasium env (one connector task per instance).
+
+Observation: ``{"pixels": {"wrist", "front", "side"}: (H, W, 3) uint8, "agent_pos": (10,) float32}`` where
+``agent_pos = [tip x, y, z, yaw, tip vx, vy, vz, wrist fx, fy, fz]`` (metres, rad, m/s, newtons; the force is
+the contact load carried by the wrist, in the world frame, so pressing down on the board gives fz > 0).
+Action: ``[x, y, z, yaw]``, an absolute target for the peg tip. The env limits the change per step to
+``MAX_STEP_POS`` / ``MAX_STEP_YAW`` relative to the previous target and clips to the workspace.
+``info`` (reset and every step): ``is_success``, ``insertion_depth`` (m the tip is below the board top),
+``lateral_err`` (m, tip to port centre), ``yaw_err`` (rad, wrapped by the connector's symmetry), and
+``misalignment`` (m, see :func:`lerobot_prefflow.sim.tasks.misalignment`).
+Success = seated (depth >= port depth - 1.5 mm) while aligned within the clearance (+0.3 mm slack);
+the episode terminates on success. A jammed peg sits at depth <= 0 and so never counts.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+os.environ.setdefault("LP_NUM_THREADS", "0")
+if os.environ["MUJOCO_GL"] in ("egl", "osmesa"):
+    os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
+
+import gymnasium as gym  # noqa: E402
+import mujoco  # noqa: E402
+import numpy as np  # noqa: E402
+from gymnasium import spaces  # noqa: E402
+
+from lerobot_prefflow.sim import scene  # noqa: E402
+from lerobot_prefflow.sim.tasks import get_split, get_task, misalignment, wrap_angle  # noqa: E402
+
+MAX_STEP_POS = 0.01  # m per control step (0.3 m/s)
+MAX_STEP_YAW = 0.1  # rad per control step
+SUCCESS_ALIGN_SLACK = 0.0003  # m beyond the clearance still counted as aligned (contact compliance)
+STATE_NAMES = ["x", "y", "z", "yaw", "vx", "vy", "vz", "fx", "fy", "fz"]
+ACTION_NAMES = ["x", "y", "z", "yaw"]
+
+
+def _make_renderer(model, height: int, width: int):
+    """A ``mujoco.Renderer``; if EGL cannot start, retry once with OSMesa (needs libosmesa6)."""
+    try:
+        return mujoco.Renderer(model, height=height, width=width)
+    except Exception as egl_error:  # noqa: BLE001 - any GL start-up failure
+        if os.environ.get("MUJOCO_GL") != "egl":
+            raise
+        try:
+            os.environ["MUJOCO_GL"] = "osmesa"
+            os.environ["PYOPENGL_PLATFORM"] = "osmesa"
+            return mujoco.Renderer(model, height=height, width=width)
+        except Exception as osmesa_error:  # noqa: BLE001
+            raise RuntimeError(
+                f"could not start headless rendering with EGL ({egl_error}) or OSMesa ({osmesa_error}). Install "
+                "libegl1 libegl-mesa0 libgl1-mesa-dri (or libosmesa6) and set MUJOCO_GL=egl (or osmesa)."
+            ) from osmesa_error
+
+
+class PrefFlowInsertionEnv(gym.Env):
+    metadata = {"render_modes": ["rgb_array"], "render_fps": scene.CONTROL_HZ}
+
+    def __init__(
+        self,
+        task: str = "usb",
+        split: str = "demo",
+        image_size: int | tuple[int, int] = 64,
+        cameras: tuple[str, ...] | list[str] = scene.CAMERAS,
+        render_mode: str | None = "rgb_array",
+        observation_type: str = "pixels_agent_pos",
+    ):
+        super().__init__()
+        self.spec_task = get_task(task)
+        self.split_spec = get_split(split)
+        if isinstance(image_size, int):
+            image_size = (image_size, image_size)
+        self.image_size = (int(image_size[0]), int(image_size[1]))
+        unknown = set(cameras) - set(scene.CAMERAS)
+        if unknown:
+            raise ValueError(f"unknown cameras {sorted(unknown)}; choose from {scene.CAMERAS}")
+        if observation_type not in ("pixels_agent_pos", "agent_pos"):
+            raise ValueError("observation_type must be 'pixels_agent_pos' or 'agent_pos'")
+        self.cameras = tuple(cameras)
+        self.observation_type = observation_type
+        self.render_mode = render_mode
+        self.task_name = task
+        self.split = split
+        self.task = self.spec_task.description
+        self.task_description = self.spec_task.description
+
+        self.model = mujoco.MjModel.from_xml_string(scene.build_mjcf(self.spec_task, self.split_spec, self.image_size))
+        self.data = mujoco.MjData(self.model)
+        self._renderer = None
+        self._board_mocap = self.model.body("board").mocapid[0]
+        self._ft_site = self.model.site("ft").id
+        self._force_adr = self.model.sensor("wrist_force").adr[0]
+        self._ctrl_lo = scene.WORKSPACE_LO.copy()
+        self._ctrl_hi = scene.WORKSPACE_HI.copy()
+        self.port_pose = np.zeros(3)  # x, y, yaw of the port in the world
+        self._target = np.zeros(4)
+        self.elapsed_steps = 0
+
+        h, w = self.image_size
+        obs_spaces = {
+            "agent_pos": spaces.Box(-np.inf, np.inf, shape=(len(STATE_NAMES),), dtype=np.float32),
+        }
+        if observation_type == "pixels_agent_pos":
+            obs_spaces["pixels"] = spaces.Dict(
+                {c: spaces.Box(0, 255, shape=(h, w, 3), dtype=np.uint8) for c in self.cameras}
+            )
+        self.observation_space = spaces.Dict(obs_spaces)
+        self.action_space = spaces.Box(
+            low=self._ctrl_lo.astype(np.float32), high=self._ctrl_hi.astype(np.float32), dtype=np.float32
+        )
+
+    # ------------------------------------------------------------------ state
+    @property
+    def tip_pos(self) -> np.ndarray:
+        return self.data.qpos[:3].copy()
+
+    @property
+    def tip_yaw(self) -> float:
+        return float(self.data.qpos[3])
+
+    @property
+    def target(self) -> np.ndarray:
+        """The target the actuators currently track (after rate limiting and clipping)."""
+        return self._target.copy()
+
+    def wrist_force(self) -> np.ndarray:
+        """Contact load on the wrist in the world frame (fz > 0 when pressing down on the board)."""
+        f_site = self.data.sensordata[self._force_adr : self._force_adr + 3]
+        rot = self.data.site_xmat[self._ft_site].reshape(3, 3)
+        return -(rot @ f_site)
+
+    def port_errors(self) -> dict[str, float]:
+        """Geometric errors of the peg with respect to the port (privileged)."""
+        spec = self.spec_task
+        px, py, pyaw = self.port_pose
+        dx, dy = self.data.qpos[0] - px, self.data.qpos[1] - py
+        c, s = math.cos(pyaw), math.sin(pyaw)
+        ex, ey = c * dx + s * dy, -s * dx + c * dy
+        yaw_err = wrap_angle(self.data.qpos[3] - pyaw, spec.symmetry)
+        depth = -float(self.data.qpos[2])  # board top is z = 0
+        return {
+            "ex": float(ex),
+            "ey": float(ey),
+            "lateral_err": float(math.hypot(ex, ey)),
+            "yaw_err": float(yaw_err),
+            "insertion_depth": depth,
+            "misalignment": float(misalignment(spec, ex, ey, yaw_err)),
+        }
+
+    def privileged_state(self) -> dict:
+        """Everything the scripted expert and the takeover gate may read."""
+        err = self.port_errors()
+        return {
+            **err,
+            "tip_pos": self.tip_pos,
+            "tip_yaw": self.tip_yaw,
+            "tip_vel": self.data.qvel[:3].copy(),
+            "wrist_force": self.wrist_force(),
+            "port_pose": self.port_pose.copy(),
+            "target": self.target,
+            "is_success": self._is_success(err),
+        }
+
+    def _is_success(self, err: dict | None = None) -> bool:
+        err = err or self.port_errors()
+        spec = self.spec_task
+        seated = err["insertion_depth"] >= spec.depth - spec.seat_tolerance
+        aligned = err["misalignment"] <= spec.clearance + SUCCESS_ALIGN_SLACK
+        return bool(seated and aligned)
+
+    def _info(self) -> dict:
+        err = self.port_errors()
+        return {
+            "is_success": self._is_success(err),
+            "insertion_depth": err["insertion_depth"],
+            "lateral_err": err["lateral_err"],
+            "yaw_err": err["yaw_err"],
+            "misalignment": err["misalignment"],
+        }
+
+    # ------------------------------------------------------------- rendering
+    def _ensure_renderer(self):
+        if self._renderer is None:
+            h, w = self.image_size
+            self._renderer = _make_renderer(self.model, h, w)
+        return self._renderer
+
+    def render_camera(self, camera: str) -> np.ndarray:
+        renderer = self._ensure_renderer()
+        renderer.update_scene(self.data, camera=camera)
+        return renderer.render()
+
+    def render(self):
+        """One HWC uint8 frame from the front camera."""
+        return self.render_camera("front")
+
+    def _obs(self) -> dict:
+        force = self.wrist_force()
+        state = np.concatenate([self.data.qpos[:4], self.data.qvel[:3], force]).astype(np.float32)
+        obs = {"agent_pos": state}
+        if self.observation_type == "pixels_agent_pos":
+            obs["pixels"] = {c: self.render_camera(c) for c in self.cameras}
+        return obs
+
+    # ------------------------------------------------------------------- gym
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        rng = self.np_random
+        sp = self.split_spec
+        mujoco.mj_resetData(self.model, self.data)
+        r = sp.port_xy_range
+        self.port_pose = np.array([rng.uniform(-r, r), rng.uniform(-r, r), rng.uniform(-1, 1) * sp.port_yaw_range])
+        self.data.mocap_pos[self._board_mocap] = [self.port_pose[0], self.port_pose[1], 0.0]
+        self.data.mocap_quat[self._board_mocap] = scene.yaw_quat(self.port_pose[2])
+        s = sp.start_xy_range
+        start = np.array(
+            [
+                rng.uniform(-s, s),
+                rng.uniform(-s, s),
+                rng.uniform(*sp.start_z_range),
+                self.port_pose[2] + rng.uniform(-1, 1) * sp.start_yaw_range,
+            ]
+        )
+        if options and "start" in options:  # explicit start pose (tests, takeovers from chosen states)
+            start = np.asarray(options["start"], dtype=float)
+        start = np.clip(start, self._ctrl_lo, self._ctrl_hi)
+        self.data.qpos[:4] = start
+        self.data.ctrl[:4] = start
+        self._target = start.copy()
+        self.elapsed_steps = 0
+        mujoco.mj_forward(self.model, self.data)
+        return self._obs(), self._info()
+
+    def step(self, action):
+        action = np.asarray(action, dtype=float).reshape(-1)
+        if action.shape != (4,):
+            raise ValueError(f"action must have 4 values [x, y, z, yaw], got shape {action.shape}")
+        if not np.all(np.isfinite(action)):
+            action = self._target.copy()
+        lim = np.array([MAX_STEP_POS] * 3 + [MAX_STEP_YAW])
+        target = np.clip(action, self._target - lim, self._target + lim)
+        target = np.clip(target, self._ctrl_lo, self._ctrl_hi)
+        self._target = target
+        self.data.ctrl[:4] = target
+        mujoco.mj_step(self.model, self.data, nstep=scene.SUBSTEPS)
+        self.elapsed_steps += 1
+        info = self._info()
+        terminated = info["is_success"]
+        reward = 1.0 if terminated else 0.0
+        return self._obs(), reward, terminated, False, info
+
+    def close(self):
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None

@@ -1,0 +1,191 @@
+"""Connector geometry of the four insertion tasks and the demo/deploy split (pure Python, no MuJoCo).
+
+Units are metres and radians. A connector cross-section is a union of axis-aligned rectangles in the port frame
+(x along the connector's long axis). The port is the same union with every rectangle grown by the per-side
+``clearance``, cut into a flat board built from boxes. The peg is rigid in the end effector and the EE frame's
+origin is the peg tip, so "peg tip == port origin, yaw == port yaw" is the seated, aligned pose.
+
+The insertion test is geometric and sharp (sim.md §5): with lateral offset ``(ex, ey)`` in the port frame and yaw
+error ``th``, every point of the cross-section stays inside the port iff roughly
+``|ex| + |th|·y_max < c`` and ``|ey| + |th|·x_max < c``; :func:`misalignment` returns the larger left-hand side.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+TASKS = ("ethernet", "usb", "sata", "charger")
+SPLITS = ("demo", "deploy")
+
+
+@dataclass(frozen=True)
+class Rect:
+    """An axis-aligned rectangle: centre (cx, cy) and half sizes (hx, hy), in metres, port frame."""
+
+    cx: float
+    cy: float
+    hx: float
+    hy: float
+
+
+@dataclass(frozen=True)
+class TaskSpec:
+    name: str
+    description: str
+    rects: tuple[Rect, ...]  # the peg cross-section
+    clearance: float  # per side, metres
+    depth: float  # port depth = insertion needed to seat, metres
+    symmetry: int = 1  # rotational symmetry order of the cross-section (yaw error is wrapped by 2*pi/symmetry)
+    peg_rgba: tuple[float, float, float, float] = (0.85, 0.55, 0.15, 1.0)
+    housing_rgba: tuple[float, float, float, float] = (0.15, 0.15, 0.18, 1.0)
+
+    @property
+    def x_max(self) -> float:
+        return max(abs(r.cx) + r.hx for r in self.rects)
+
+    @property
+    def y_max(self) -> float:
+        return max(abs(r.cy) + r.hy for r in self.rects)
+
+    @property
+    def yaw_limit(self) -> float:
+        """Largest yaw error (rad) that still enters with zero lateral error."""
+        return self.clearance / max(self.x_max, self.y_max)
+
+    @property
+    def seat_tolerance(self) -> float:
+        """Success needs insertion depth >= depth - seat_tolerance."""
+        return 0.0015
+
+    @property
+    def task_description(self) -> str:
+        return self.description
+
+
+def _mm(*v: float) -> tuple[float, ...]:
+    return tuple(x * 1e-3 for x in v)
+
+
+def _rect_mm(cx: float, cy: float, w: float, h: float) -> Rect:
+    """A rectangle from its centre and full width/height in millimetres."""
+    return Rect(*_mm(cx, cy, w / 2, h / 2))
+
+
+TASK_SPECS: dict[str, TaskSpec] = {
+    # RJ45 plug: 11.7 x 8 mm body plus a latch tab on one side (keyed: the tab only fits one way round).
+    "ethernet": TaskSpec(
+        name="ethernet",
+        description="insert the ethernet cable into the port",
+        rects=(_rect_mm(0, 0, 11.7, 8.0), _rect_mm(0, 4.75, 4.0, 1.5)),
+        clearance=0.5e-3,
+        depth=12e-3,
+        peg_rgba=(0.80, 0.80, 0.85, 1.0),
+        housing_rgba=(0.20, 0.35, 0.80, 1.0),
+    ),
+    # USB-A plug: a thin 12 x 4.5 mm rectangle, strongly yaw-sensitive, symmetric under a half turn.
+    "usb": TaskSpec(
+        name="usb",
+        description="insert the usb connector into the port",
+        rects=(_rect_mm(0, 0, 12.0, 4.5),),
+        clearance=0.4e-3,
+        depth=12e-3,
+        symmetry=2,
+        peg_rgba=(0.78, 0.78, 0.80, 1.0),
+        housing_rgba=(0.10, 0.10, 0.12, 1.0),
+    ),
+    # SATA data plug: a 10 x 2.4 mm blade with an L-shaped key at one end, tightest clearance.
+    "sata": TaskSpec(
+        name="sata",
+        description="insert the sata connector into the port",
+        rects=(_rect_mm(0, 0, 10.0, 2.4), _rect_mm(4.25, 1.9, 1.5, 1.4)),
+        clearance=0.3e-3,
+        depth=10e-3,
+        peg_rgba=(0.85, 0.20, 0.20, 1.0),
+        housing_rgba=(0.55, 0.10, 0.10, 1.0),
+    ),
+    # Polarised two-prong wall charger: blades 12.7 mm apart (one wider), so yaw errors act on a long lever.
+    "charger": TaskSpec(
+        name="charger",
+        description="insert the charger plug into the socket",
+        rects=(_rect_mm(-6.35, 0, 1.6, 6.4), _rect_mm(6.35, 0, 2.2, 6.4)),
+        clearance=0.5e-3,
+        depth=12e-3,
+        peg_rgba=(0.85, 0.70, 0.30, 1.0),
+        housing_rgba=(0.92, 0.92, 0.92, 1.0),
+    ),
+}
+
+
+@dataclass(frozen=True)
+class SplitSpec:
+    """Episode distribution. ``demo`` is the narrow nominal one the demos come from; ``deploy`` is shifted.
+
+    The deployment gap combines three shifts (sim.md §7): a wider port-pose range (extrapolation), a 1 cm / ~2°
+    shift of the front camera and a lighting/colour change. The clearance is the task's and does not change.
+    """
+
+    name: str
+    port_xy_range: float  # port centre ~ U(-r, r)^2 around the board centre
+    port_yaw_range: float  # port yaw ~ U(-r, r)
+    start_xy_range: float  # EE start ~ U(-r, r)^2
+    start_z_range: tuple[float, float]  # EE start height above the board top
+    start_yaw_range: float
+    front_cam_offset: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    front_target_offset: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    light_dir: tuple[float, float, float] = (-0.3, 0.4, -1.0)
+    light_diffuse: float = 0.75
+    board_rgba: tuple[float, float, float, float] = (0.62, 0.64, 0.60, 1.0)
+    extra: dict = field(default_factory=dict)
+
+
+SPLIT_SPECS: dict[str, SplitSpec] = {
+    "demo": SplitSpec(
+        name="demo",
+        port_xy_range=0.015,
+        port_yaw_range=math.radians(5.0),
+        start_xy_range=0.03,
+        start_z_range=(0.05, 0.08),
+        start_yaw_range=math.radians(6.0),
+    ),
+    "deploy": SplitSpec(
+        name="deploy",
+        port_xy_range=0.030,
+        port_yaw_range=math.radians(12.0),
+        start_xy_range=0.035,
+        start_z_range=(0.05, 0.08),
+        start_yaw_range=math.radians(10.0),
+        front_cam_offset=(0.010, 0.0, -0.006),
+        front_target_offset=(0.006, 0.004, 0.0),
+        light_dir=(0.4, 0.2, -1.0),
+        light_diffuse=0.55,
+        board_rgba=(0.58, 0.60, 0.66, 1.0),
+    ),
+}
+
+
+def get_task(name: str) -> TaskSpec:
+    if name not in TASK_SPECS:
+        raise ValueError(f"unknown task {name!r}; choose one of {', '.join(TASKS)}")
+    return TASK_SPECS[name]
+
+
+def get_split(name: str) -> SplitSpec:
+    if name not in SPLIT_SPECS:
+        raise ValueError(f"unknown split {name!r}; choose one of {', '.join(SPLITS)}")
+    return SPLIT_SPECS[name]
+
+
+def wrap_angle(a: float, symmetry: int = 1) -> float:
+    """Wrap an angle to (-pi/symmetry, pi/symmetry]."""
+    period = 2.0 * math.pi / symmetry
+    return (a + period / 2) % period - period / 2
+
+
+def misalignment(spec: TaskSpec, ex: float, ey: float, yaw_err: float) -> float:
+    """The worst per-axis offset (m) of the cross-section's extreme points from where they fit.
+
+    Insertion is possible iff this is below ``spec.clearance`` (up to second-order terms).
+    """
+    th = abs(yaw_err)
+    return max(abs(ex) + th * spec.y_max, abs(ey) + th * spec.x_max)
