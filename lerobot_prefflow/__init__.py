@@ -1,0 +1,22 @@
+"""lerobot-prefflow: PreferenceFlow for LeRobot.
+
+Guide a frozen pi05 flow policy at test time with a small preference scorer learned from human takeovers.
+Importing this package registers with LeRobot:
+
+- policy `prefflow` (a frozen pi05 + a trainable scorer) and its processors,
+- policy `pi05_small` (LeRobot's pi05 at laptop size, for tests and the simulated benchmark),
+- env `prefflow_insertion` (the simulated precision-insertion tasks), when its module is present.
+"""
+
+import importlib.util
+
+from .policies.pi05_small import PI05SmallConfig
+from .policies.pi05_small import processor_pi05_small as _pi05_small_processors  # noqa: F401  (registers steps)
+from .policies.prefflow import PrefflowConfig
+from .policies.prefflow import processor_prefflow as _prefflow_processors  # noqa: F401  (registers steps)
+
+if importlib.util.find_spec("lerobot_prefflow.sim.configuration") is not None:
+    from .sim import configuration as _sim_configuration  # noqa: F401  (registers the env type)
+
+__all__ = ["PI05SmallConfig", "PrefflowConfig"]
+__version__ = "0.1.0"

@@ -1,0 +1,136 @@
+"""The interface between PreferenceFlow and a frozen flow policy, and its implementation for LeRobot's pi05.
+
+The scorer, the losses and the sampler only need four things from the base: encode an observation once
+(conditioning tokens + mask, plus whatever the sampler reuses), the velocity at (x_t, t), the time convention, and
+which action dims are real. `PI05Backbone` provides them by calling pi05's own `embed_prefix`, prefix forward and
+`denoise_step`; nothing of pi05 is re-implemented.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+from typing import Any, Literal, Protocol
+
+import torch
+from torch import Tensor
+
+from lerobot.policies.common.vla_utils import make_att_2d_masks, prepare_attention_masks_4d
+from lerobot.policies.pi05.modeling_pi05 import PI05Policy
+from lerobot.utils.constants import OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TOKENS
+
+FeatureSource = Literal["prefix_embeddings", "prefix_hidden_states"]
+
+
+@dataclass
+class EncodedObservation:
+    """One prefix pass of the frozen base, reused by every flow step of one chunk.
+
+    Attributes:
+        tokens: (B, P, D) float32 conditioning tokens Z_s read by the scorer.
+        mask: (B, P) bool, True for valid tokens (m_s).
+        sampler_state: whatever the base's velocity needs again (pi05: prefix pad mask + KV cache).
+    """
+
+    tokens: Tensor
+    mask: Tensor
+    sampler_state: Any
+
+    @property
+    def batch_size(self) -> int:
+        return self.tokens.shape[0]
+
+
+class FlowBackbone(Protocol):
+    """What PreferenceFlow needs from a frozen flow-matching policy."""
+
+    #: "noise_at_1": x_t = t·noise + (1 − t)·action, sampled from t = 1 to t = 0 with dt = −1/T (pi05/openpi).
+    time_convention: str
+    chunk_size: int  # H, steps per sampled chunk
+    padded_action_dim: int  # width of x_t and v (pi05: max_action_dim = 32)
+    action_dim: int  # real action dims; the rest is padding and never guided
+    conditioning_dim: int  # D of the conditioning tokens
+    num_inference_steps: int
+
+    def encode(self, batch: dict[str, Tensor]) -> EncodedObservation: ...
+
+    def velocity(self, encoded: EncodedObservation, x_t: Tensor, t: Tensor) -> Tensor: ...
+
+    def sample_noise(self, batch_size: int, device: torch.device) -> Tensor: ...
+
+    def repeat(self, encoded: EncodedObservation, n: int) -> EncodedObservation: ...
+
+
+class PI05Backbone:
+    """`FlowBackbone` over a LeRobot `PI05Policy` (pi05 or pi05_small)."""
+
+    time_convention = "noise_at_1"
+
+    def __init__(self, policy: PI05Policy, feature_source: FeatureSource = "prefix_hidden_states"):
+        if not isinstance(policy, PI05Policy):
+            raise TypeError(f"PI05Backbone needs a PI05Policy, got {type(policy).__name__}.")
+        if feature_source not in ("prefix_embeddings", "prefix_hidden_states"):
+            raise ValueError(
+                f"feature_source must be 'prefix_embeddings' or 'prefix_hidden_states', got {feature_source!r}."
+            )
+        self.policy = policy
+        self.model = policy.model
+        self.feature_source = feature_source
+        cfg = policy.config
+        self.chunk_size = cfg.chunk_size
+        self.padded_action_dim = cfg.max_action_dim
+        self.action_dim = cfg.output_features["action"].shape[0]
+        self.num_inference_steps = cfg.num_inference_steps
+        self.conditioning_dim = self.model.paligemma_with_expert.paligemma.config.text_config.hidden_size
+        self.prefix_encodes = 0  # counted so tests and benchmarks can check "once per chunk"
+
+    def encode(self, batch: dict[str, Tensor]) -> EncodedObservation:
+        """pi05's prefix pass (as in `PI05Pytorch.sample_actions`), keeping the tokens it discards."""
+        self.prefix_encodes += 1
+        images, img_masks = self.policy._preprocess_images(batch)  # noqa: SLF001  (pi05's own preprocessing)
+        tokens, masks = batch[OBS_LANGUAGE_TOKENS], batch[OBS_LANGUAGE_ATTENTION_MASK]
+        embs, pad_masks, att_masks = self.model.embed_prefix(images, img_masks, tokens, masks)
+        att_4d = prepare_attention_masks_4d(make_att_2d_masks(pad_masks, att_masks))
+        position_ids = torch.cumsum(pad_masks, dim=1) - 1
+        self.model.paligemma_with_expert.paligemma.model.language_model.config._attn_implementation = "eager"  # noqa: SLF001
+        (hidden, _), past_key_values = self.model.paligemma_with_expert.forward(
+            attention_mask=att_4d,
+            position_ids=position_ids,
+            past_key_values=None,
+            inputs_embeds=[embs, None],
+            use_cache=True,
+        )
+        features = hidden if self.feature_source == "prefix_hidden_states" else embs
+        return EncodedObservation(
+            tokens=features.to(torch.float32),
+            mask=pad_masks,
+            sampler_state=(pad_masks, past_key_values),
+        )
+
+    def velocity(self, encoded: EncodedObservation, x_t: Tensor, t: Tensor) -> Tensor:
+        """v(x_t, t), shape (B, H, padded_action_dim), float32. pi05 clones the KV cache itself."""
+        prefix_pad_masks, past_key_values = encoded.sampler_state
+        return self.model.denoise_step(
+            prefix_pad_masks=prefix_pad_masks, past_key_values=past_key_values, x_t=x_t, timestep=t
+        )
+
+    def sample_noise(self, batch_size: int, device: torch.device) -> Tensor:
+        return self.model.sample_noise((batch_size, self.chunk_size, self.padded_action_dim), device)
+
+    def repeat(self, encoded: EncodedObservation, n: int) -> EncodedObservation:
+        """Each observation repeated n times (row i → rows i·n … i·n+n−1), without a second prefix pass."""
+        from transformers.cache_utils import DynamicCache
+
+        pad_masks, cache = encoded.sampler_state
+        repeated = DynamicCache(
+            tuple((k.repeat_interleave(n, 0), v.repeat_interleave(n, 0), sw) for k, v, sw in cache)
+        )
+        return replace(
+            encoded,
+            tokens=encoded.tokens.repeat_interleave(n, 0),
+            mask=encoded.mask.repeat_interleave(n, 0),
+            sampler_state=(pad_masks.repeat_interleave(n, 0), repeated),
+        )
+
+    @property
+    def device(self) -> torch.device:
+        return next(self.policy.parameters()).device

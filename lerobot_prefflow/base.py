@@ -1,0 +1,175 @@
+"""Find, load and fingerprint the frozen base policy that a `prefflow` scorer guides.
+
+A scorer is only meaningful on the exact base it was trained against (it reads that base's conditioning tokens and
+its normalised action space), so the base is referenced by path or Hub id + revision, loaded strictly, checked
+against the file it came from, and fingerprinted by the SHA-256 of its `model.safetensors`.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+from safetensors import safe_open
+
+from lerobot.configs.policies import PreTrainedConfig
+from lerobot.policies.pi05.configuration_pi05 import PI05Config
+from lerobot.policies.pretrained import PreTrainedPolicy
+
+BASE_WEIGHTS = "model.safetensors"
+# Only these are read from a base or scorer repo: never a pickle.
+SAFE_FILE_PATTERNS = ["*.json", "*.safetensors", "*.md", "tokenizer/*", "*.model", "*.txt"]
+
+
+class BaseResolutionError(RuntimeError):
+    """The base checkpoint a scorer needs cannot be found or is not the one the scorer was trained on."""
+
+
+@dataclass(frozen=True)
+class ResolvedBase:
+    path: Path  # a local folder holding config.json, model.safetensors and the processor files
+    reference: str  # what the user gave (path or Hub id)
+    revision: str | None
+
+
+def resolve_base(reference: str | os.PathLike | None, revision: str | None = None) -> ResolvedBase:
+    """Return a local folder for `reference`: an existing directory, or a Hub snapshot (cache-first).
+
+    Honours `HF_HUB_OFFLINE=1`: a Hub id then resolves only from the local cache.
+    """
+    if reference is None or str(reference) == "":
+        raise BaseResolutionError(
+            "prefflow needs a frozen base policy: pass `--policy.base_path=<pi05 checkpoint folder or Hub id>` "
+            "(for example the `pretrained_model` folder of a pi05 lerobot-train checkpoint)."
+        )
+    local = Path(reference).expanduser()
+    if local.is_dir():
+        if not (local / "config.json").is_file() or not (local / BASE_WEIGHTS).is_file():
+            raise BaseResolutionError(
+                f"Base folder {local} has no config.json + {BASE_WEIGHTS}. Point `--policy.base_path` at the "
+                "`pretrained_model` folder of a checkpoint (e.g. outputs/train/<run>/checkpoints/last/pretrained_model)."
+            )
+        return ResolvedBase(local.resolve(), str(reference), revision)
+    if local.exists() or str(reference).startswith((".", "/", "~")):
+        raise BaseResolutionError(f"Base path {reference} is not a folder. Point it at a checkpoint folder.")
+
+    from huggingface_hub import snapshot_download
+    from huggingface_hub.errors import HFValidationError, LocalEntryNotFoundError
+
+    try:
+        folder = snapshot_download(str(reference), revision=revision, allow_patterns=SAFE_FILE_PATTERNS)
+    except (LocalEntryNotFoundError, HFValidationError, OSError) as err:
+        offline = os.environ.get("HF_HUB_OFFLINE", "0") not in ("0", "", "false", "False")
+        hint = (
+            "HF_HUB_OFFLINE is set and the base is not in the local Hub cache; download it once online "
+            "(`hf download " + str(reference) + "`) or"
+            if offline
+            else "Check the id and revision, log in with `hf auth login` if it is private, or"
+        )
+        raise BaseResolutionError(
+            f"Could not resolve base `{reference}` (revision {revision or 'main'}): {err}. {hint} point "
+            "`--policy.base_path` at a local copy of the checkpoint."
+        ) from err
+    return ResolvedBase(Path(folder), str(reference), revision)
+
+
+def _fingerprint_cache() -> Path:
+    return Path(os.environ.get("PREFFLOW_CACHE", Path.home() / ".cache" / "lerobot-prefflow")) / "fingerprints.json"
+
+
+def fingerprint_weights(weights_file: Path) -> str:
+    """SHA-256 of the weights file.
+
+    Hub LFS blobs are named by their SHA-256, so a file from the Hub cache costs nothing; a local file is hashed
+    once and remembered by (path, size, mtime), since a real pi05 is ~14 GB.
+    """
+    blob = Path(weights_file).resolve()
+    if blob.parent.name == "blobs" and len(blob.name) == 64:
+        return "sha256:" + blob.name
+    stat = blob.stat()
+    key = f"{blob}:{stat.st_size}:{stat.st_mtime_ns}"
+    cache_file = _fingerprint_cache()
+    try:
+        cache = json.loads(cache_file.read_text())
+    except (OSError, ValueError):
+        cache = {}
+    if key in cache:
+        return cache[key]
+    digest = hashlib.sha256()
+    with open(blob, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 24), b""):
+            digest.update(block)
+    fingerprint = "sha256:" + digest.hexdigest()
+    if stat.st_size > 1 << 28:  # only worth remembering for big files
+        try:
+            cache[key] = fingerprint
+            cache_file.parent.mkdir(parents=True, exist_ok=True)
+            tmp = cache_file.with_suffix(".tmp")
+            tmp.write_text(json.dumps(cache))
+            tmp.replace(cache_file)
+        except OSError:
+            pass
+    return fingerprint
+
+
+def supported_base_config(config: PreTrainedConfig) -> PI05Config:
+    if not isinstance(config, PI05Config):
+        raise BaseResolutionError(
+            f"prefflow guides flow-matching policies in LeRobot's pi05 family (pi05, pi05_small); the base is a "
+            f"`{config.type}` policy. Train or pick a pi05 checkpoint as the base."
+        )
+    if getattr(config, "use_relative_actions", False):
+        raise BaseResolutionError("prefflow does not support pi05 bases trained with `use_relative_actions=true`.")
+    for flag in ("use_visual_memory", "use_proprioceptive_memory"):
+        if getattr(config, flag, False):
+            raise BaseResolutionError(f"prefflow does not support pi05 memory (MEM); the base sets `{flag}=true`.")
+    return config
+
+
+def _verify_loaded(policy: PreTrainedPolicy, weights_file: Path) -> None:
+    """Refuse a base whose weights did not load (pi05's from_pretrained falls back to random init silently)."""
+    state = policy.state_dict()
+    with safe_open(str(weights_file), framework="pt") as fh:
+        file_keys = list(fh.keys())
+        if not file_keys:
+            raise BaseResolutionError(f"{weights_file} holds no tensors.")
+        # Compare a spread of tensors; pi05 prefixes keys with "model." when it loads them.
+        probe = file_keys[:: max(1, len(file_keys) // 8)] + [file_keys[-1]]
+        for key in probe:
+            model_key = key if key in state else f"model.{key}"
+            if model_key not in state:
+                continue  # renamed by pi05's key fixer; the other probes decide
+            if not torch.equal(state[model_key].detach().cpu().to(torch.float32),
+                               fh.get_tensor(key).to(torch.float32)):
+                raise BaseResolutionError(
+                    f"The base policy's weights do not match {weights_file} (tensor `{key}` differs): its "
+                    "from_pretrained returned a randomly initialised model. Check that the checkpoint is complete."
+                )
+        matched = sum((k in state) or (f"model.{k}" in state) for k in file_keys)
+    if matched < 0.9 * len(state):
+        raise BaseResolutionError(
+            f"Only {matched} of the base policy's {len(state)} tensors are in {weights_file}: the base would run with "
+            "random weights. Check that the checkpoint matches its config."
+        )
+
+
+def load_frozen_base(resolved: ResolvedBase, device: str | torch.device | None = None) -> PreTrainedPolicy:
+    """Load the base policy strictly, verify its weights, freeze it and put it in eval mode."""
+    from lerobot.policies.factory import get_policy_class
+
+    config = supported_base_config(PreTrainedConfig.from_pretrained(resolved.path))
+    if device is not None:
+        config.device = str(device)
+    policy_cls = get_policy_class(config.type)
+    # pi05 prints progress and swallows load failures; we check the result ourselves below.
+    logging.getLogger(__name__).info("loading frozen base %s from %s", config.type, resolved.path)
+    policy = policy_cls.from_pretrained(resolved.path, config=config, strict=True)
+    _verify_loaded(policy, resolved.path / BASE_WEIGHTS)
+    policy.requires_grad_(False)
+    policy.eval()
+    return policy

@@ -1,0 +1,119 @@
+"""`pi05_small`: LeRobot's `PI05Policy` with small towers.
+
+Only construction changes. The prefix embedding, the prefix forward with its KV cache, `denoise_step`, the Euler
+sampler, the training loss, the processors' conventions and the checkpoint format are LeRobot's own code, so
+everything built and tested against `pi05_small` runs unchanged against a real pi05.
+"""
+
+import torch
+from torch import nn
+
+from lerobot.policies.pi05.modeling_pi05 import PaliGemmaWithExpertModel, PI05Policy, PI05Pytorch
+from lerobot.policies.pretrained import PreTrainedPolicy
+from lerobot.policies.rtc.modeling_rtc import RTCProcessor
+from lerobot.utils.import_utils import require_package
+
+from .configuration_pi05_small import PI05_NUM_HEADS, PI05_NUM_KV_HEADS, PI05SmallConfig
+from .tokenizer import VOCAB_SIZE
+
+
+class SmallPaliGemmaWithExpertModel(PaliGemmaWithExpertModel):
+    """`PaliGemmaWithExpertModel` with widths, depths, SigLIP size and vocabulary read from `PI05SmallConfig`."""
+
+    def __init__(self, config: PI05SmallConfig):
+        nn.Module.__init__(self)
+        from transformers.models.auto import CONFIG_MAPPING
+
+        from lerobot.policies.pi_gemma import PaliGemmaForConditionalGenerationWithPiGemma, PiGemmaForCausalLM
+
+        self.freeze_vision_encoder = config.freeze_vision_encoder
+        self.train_expert_only = config.train_expert_only
+
+        vlm = CONFIG_MAPPING["paligemma"]()
+        vlm._vocab_size = VOCAB_SIZE  # noqa: SLF001
+        vlm.image_token_index = VOCAB_SIZE
+        text = vlm.text_config
+        text.hidden_size = config.vlm_width
+        text.intermediate_size = config.vlm_mlp_dim
+        text.num_attention_heads = PI05_NUM_HEADS
+        text.num_key_value_heads = PI05_NUM_KV_HEADS
+        text.head_dim = config.head_dim
+        text.num_hidden_layers = config.vlm_depth
+        text.hidden_activation = "gelu_pytorch_tanh"
+        text.dtype = "float32"
+        text.vocab_size = VOCAB_SIZE
+        text.use_adarms = False
+        text.adarms_cond_dim = None
+        vision = vlm.vision_config
+        vision.image_size = config.image_resolution[0]
+        vision.patch_size = config.vision_patch_size
+        vision.hidden_size = config.vision_width
+        vision.intermediate_size = config.vision_mlp_dim
+        vision.num_hidden_layers = config.vision_depth
+        vision.num_attention_heads = config.vision_num_heads
+        # Image tokens are concatenated with language embeddings, so SigLIP projects to the VLM width.
+        vision.projection_dim = config.vlm_width
+        vision.projector_hidden_act = "gelu_fast"
+        vision.dtype = "float32"
+
+        expert = CONFIG_MAPPING["gemma"](
+            head_dim=config.head_dim,
+            hidden_size=config.expert_width,
+            intermediate_size=config.expert_mlp_dim,
+            num_attention_heads=PI05_NUM_HEADS,
+            num_hidden_layers=config.vlm_depth,
+            num_key_value_heads=PI05_NUM_KV_HEADS,
+            vocab_size=VOCAB_SIZE,
+            hidden_activation="gelu_pytorch_tanh",
+            dtype="float32",
+            use_adarms=True,
+            adarms_cond_dim=config.expert_width,
+        )
+
+        self.paligemma = PaliGemmaForConditionalGenerationWithPiGemma(config=vlm)
+        self.gemma_expert = PiGemmaForCausalLM(config=expert)
+        self.gemma_expert.model.embed_tokens = None
+
+        self.to_bfloat16_for_selected_params(config.dtype)
+        self._set_requires_grad()
+
+
+class SmallPI05Pytorch(PI05Pytorch):
+    """`PI05Pytorch` whose backbone is `SmallPaliGemmaWithExpertModel`; every method is inherited."""
+
+    def __init__(self, config: PI05SmallConfig, rtc_processor: RTCProcessor | None = None):
+        nn.Module.__init__(self)
+        self.config = config
+        self.rtc_processor = rtc_processor
+        if config.image_resolution[0] != config.image_resolution[1]:
+            raise ValueError(f"pi05 expects square images, got image_resolution={config.image_resolution}.")
+
+        self.paligemma_with_expert = SmallPaliGemmaWithExpertModel(config)
+        self.action_in_proj = nn.Linear(config.max_action_dim, config.expert_width)
+        self.action_out_proj = nn.Linear(config.expert_width, config.max_action_dim)
+        self.time_mlp_in = nn.Linear(config.expert_width, config.expert_width)
+        self.time_mlp_out = nn.Linear(config.expert_width, config.expert_width)
+        self.gradient_checkpointing_enabled = False
+        if config.compile_model:
+            torch.set_float32_matmul_precision("high")
+            self.sample_actions = torch.compile(self.sample_actions, mode=config.compile_mode)
+            self.forward = torch.compile(self.forward, mode=config.compile_mode)
+
+
+class PI05SmallPolicy(PI05Policy):
+    """`PI05Policy` built around `SmallPI05Pytorch`. Loading, saving, sampling and training are pi05's."""
+
+    config_class = PI05SmallConfig
+    name = "pi05_small"
+
+    def __init__(self, config: PI05SmallConfig, **kwargs):
+        require_package("transformers", extra="pi")
+        PreTrainedPolicy.__init__(self, config)
+        config.validate_features()
+        self.config = config
+        self.init_rtc_processor()
+        self.model = SmallPI05Pytorch(config, rtc_processor=self.rtc_processor)
+        if config.gradient_checkpointing:
+            self.model.gradient_checkpointing_enable()
+        self.model.to(config.device)
+        self.reset()

@@ -1,0 +1,74 @@
+"""Processors of `pi05_small`: pi05's own pipeline with a tokenizer built in code instead of PaliGemma's.
+
+The step order, the normaliser (quantiles), the state-to-prompt discretisation and the step names are pi05's,
+so lerobot-train's processor overrides (keyed by step name) apply exactly as they do for pi05.
+"""
+
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+
+from lerobot.policies.pi05.processor_pi05 import Pi05PrepareStateTokenizerProcessorStep
+from lerobot.processor import (
+    AbsoluteActionsProcessorStep,
+    PolicyAction,
+    PolicyProcessorPipeline,
+    ProcessorStep,
+    ProcessorStepRegistry,
+    RelativeActionsProcessorStep,
+    TokenizerProcessorStep,
+    make_default_policy_processor_steps,
+    make_policy_processor_pipelines,
+)
+
+from .configuration_pi05_small import PI05SmallConfig
+from .tokenizer import build_prompt_tokenizer
+
+
+@ProcessorStepRegistry.register(name="pi05_small_tokenizer_processor")
+@dataclass
+class LocalPromptTokenizerProcessorStep(TokenizerProcessorStep):
+    """LeRobot's `TokenizerProcessorStep` using the built-in prompt tokenizer (see `tokenizer.py`).
+
+    The tokenizer is rebuilt from code when the pipeline is reloaded, so a saved `pi05_small` checkpoint needs no
+    tokenizer files and no Hub access.
+    """
+
+    def __post_init__(self):
+        if self.tokenizer is None and self.tokenizer_name is None:
+            self.tokenizer = build_prompt_tokenizer()
+        super().__post_init__()
+
+
+def make_pi05_small_pre_post_processors(
+    config: PI05SmallConfig,
+    dataset_stats: dict[str, dict[str, torch.Tensor]] | None = None,
+) -> tuple[
+    PolicyProcessorPipeline[dict[str, Any], dict[str, Any]],
+    PolicyProcessorPipeline[PolicyAction, PolicyAction],
+]:
+    """pi05's pre/post-processors (see `make_pi05_pre_post_processors`) with the local tokenizer."""
+    relative_step = RelativeActionsProcessorStep(
+        enabled=config.use_relative_actions,
+        exclude_joints=getattr(config, "relative_exclude_joints", []),
+        action_names=getattr(config, "action_feature_names", None),
+    )
+    steps = make_default_policy_processor_steps(config, dataset_stats)
+    input_steps: list[ProcessorStep] = [
+        steps.rename_observations,
+        steps.add_batch_dim,
+        relative_step,
+        steps.normalize,  # must precede the state discretisation, which expects states in [-1, 1]
+        Pi05PrepareStateTokenizerProcessorStep(max_state_dim=config.max_state_dim),
+        LocalPromptTokenizerProcessorStep(
+            max_length=config.tokenizer_max_length, padding_side="right", padding="max_length"
+        ),
+        steps.to_device,
+    ]
+    output_steps: list[ProcessorStep] = [
+        steps.unnormalize,
+        AbsoluteActionsProcessorStep(enabled=config.use_relative_actions, relative_step=relative_step),
+        steps.to_cpu,
+    ]
+    return make_policy_processor_pipelines(input_steps=input_steps, output_steps=output_steps)

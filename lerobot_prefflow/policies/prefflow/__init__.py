@@ -1,0 +1,5 @@
+"""The `prefflow` policy: a frozen pi05 guided by a trainable preference scorer."""
+
+from .configuration_prefflow import PrefflowConfig
+
+__all__ = ["PrefflowConfig"]

@@ -1,0 +1,148 @@
+"""Configuration of the `prefflow` policy (PreferenceFlow on a frozen LeRobot pi05).
+
+Defaults follow the paper where it states them (K = 10 scored steps, 10 executed steps per chunk, Euler sampling
+with the base's step count); the rest are starting points to tune on validation episodes.
+"""
+
+from dataclasses import dataclass, field
+from typing import Literal
+
+from lerobot.configs import NormalizationMode, PreTrainedConfig
+from lerobot.optim import AdamWConfig, CosineDecayWithWarmupSchedulerConfig
+
+InferenceMode = Literal["guided", "rerank", "base"]
+FeatureSource = Literal["prefix_embeddings", "prefix_hidden_states"]
+
+
+@PreTrainedConfig.register_subclass("prefflow")
+@dataclass
+class PrefflowConfig(PreTrainedConfig):
+    # --- The frozen base -------------------------------------------------------------------------------------
+    # A pi05-family checkpoint: a local `pretrained_model` folder or a Hub id. Never trained, never saved here.
+    base_path: str | None = None
+    base_revision: str | None = None
+    # SHA-256 of the base weights, recorded when the scorer is created; loading on another base is refused.
+    base_fingerprint: str | None = None
+    allow_base_mismatch: bool = False
+
+    # --- Scorer F(s, a[0:K]) ---------------------------------------------------------------------------------
+    scored_steps: int = 10  # K
+    scorer_width: int = 128
+    scorer_heads: int = 4
+    scorer_layers: int = 1
+    scorer_dropout: float = 0.0
+    # Which frozen tokens the scorer reads: pi05's prefix input embeddings or its prefix hidden states.
+    feature_source: FeatureSource = "prefix_hidden_states"
+    # Architecture ablation: self-attention among the K action tokens before the score heads.
+    temporal_self_attention: bool = False
+
+    # --- Objective (all in the base's normalised action coordinates) -----------------------------------------
+    temperature: float = 1.0  # τ of the Bradley-Terry likelihood
+    grad_cap: float = 1.0  # g_max
+    lambda_cap: float = 1.0
+    lambda_zero: float = 0.1
+    anchor_noise_std: float = 0.05  # σ_a of the zero-gradient anchors
+    # Randomised-label control (paper Table IV): flip this fraction of pairs, chosen by dataset index and seed.
+    label_flip_fraction: float = 0.0
+    label_flip_seed: int = 0
+
+    # --- Sampling --------------------------------------------------------------------------------------------
+    inference_mode: InferenceMode = "guided"
+    guidance_weight: float = 1.0  # λ; 0 reproduces the base exactly
+    max_guidance_norm: float | None = None  # optional cap on ‖λ∇F‖ per flow step
+    rerank_candidates: int = 5
+    num_inference_steps: int | None = None  # None: the base's own
+    n_action_steps: int = 10  # actions executed per chunk before replanning
+
+    # --- Training --------------------------------------------------------------------------------------------
+    optimizer_lr: float = 3e-4
+    optimizer_betas: tuple[float, float] = (0.9, 0.999)
+    optimizer_eps: float = 1e-8
+    optimizer_weight_decay: float = 1e-4
+    optimizer_grad_clip_norm: float = 1.0
+    scheduler_warmup_steps: int = 100
+    scheduler_decay_steps: int = 5_000
+    scheduler_decay_lr: float = 3e-5
+
+    # The base's own normaliser (kept in the processors) does all normalisation; the standard step is a no-op.
+    normalization_mapping: dict[str, NormalizationMode] = field(
+        default_factory=lambda: {
+            "VISUAL": NormalizationMode.IDENTITY,
+            "STATE": NormalizationMode.IDENTITY,
+            "ACTION": NormalizationMode.IDENTITY,
+        }
+    )
+
+    def __post_init__(self):
+        super().__post_init__()
+        positive = {
+            "scored_steps": self.scored_steps, "scorer_width": self.scorer_width, "scorer_heads": self.scorer_heads,
+            "scorer_layers": self.scorer_layers, "temperature": self.temperature,
+            "rerank_candidates": self.rerank_candidates, "n_action_steps": self.n_action_steps,
+        }
+        for name, value in positive.items():
+            if value <= 0:
+                raise ValueError(f"prefflow: `{name}` must be > 0, got {value}.")
+        non_negative = {
+            "grad_cap": self.grad_cap, "lambda_cap": self.lambda_cap, "lambda_zero": self.lambda_zero,
+            "anchor_noise_std": self.anchor_noise_std, "guidance_weight": self.guidance_weight,
+        }
+        for name, value in non_negative.items():
+            if value < 0:
+                raise ValueError(f"prefflow: `{name}` must be ≥ 0, got {value}.")
+        if self.scorer_width % self.scorer_heads:
+            raise ValueError(
+                f"prefflow: `scorer_width` ({self.scorer_width}) must be divisible by `scorer_heads` "
+                f"({self.scorer_heads})."
+            )
+        if not 0.0 <= self.label_flip_fraction <= 1.0:
+            raise ValueError(f"prefflow: `label_flip_fraction` must be in [0, 1], got {self.label_flip_fraction}.")
+        if self.inference_mode not in ("guided", "rerank", "base"):
+            raise ValueError(
+                f"prefflow: `inference_mode` must be 'guided', 'rerank' or 'base', got {self.inference_mode!r}."
+            )
+        if self.feature_source not in ("prefix_embeddings", "prefix_hidden_states"):
+            raise ValueError(
+                "prefflow: `feature_source` must be 'prefix_embeddings' or 'prefix_hidden_states', got "
+                f"{self.feature_source!r}."
+            )
+        if self.max_guidance_norm is not None and self.max_guidance_norm <= 0:
+            raise ValueError(f"prefflow: `max_guidance_norm` must be > 0 or null, got {self.max_guidance_norm}.")
+        if self.num_inference_steps is not None and self.num_inference_steps <= 0:
+            raise ValueError(f"prefflow: `num_inference_steps` must be > 0 or null, got {self.num_inference_steps}.")
+
+    def validate_features(self) -> None:
+        if not self.base_path:
+            raise ValueError(
+                "prefflow needs a frozen base policy: pass `--policy.base_path=<pi05 checkpoint folder or Hub id>`."
+            )
+
+    def get_optimizer_preset(self) -> AdamWConfig:
+        return AdamWConfig(
+            lr=self.optimizer_lr,
+            betas=self.optimizer_betas,
+            eps=self.optimizer_eps,
+            weight_decay=self.optimizer_weight_decay,
+            grad_clip_norm=self.optimizer_grad_clip_norm,
+        )
+
+    def get_scheduler_preset(self) -> CosineDecayWithWarmupSchedulerConfig:
+        return CosineDecayWithWarmupSchedulerConfig(
+            peak_lr=self.optimizer_lr,
+            decay_lr=self.scheduler_decay_lr,
+            num_warmup_steps=self.scheduler_warmup_steps,
+            num_decay_steps=self.scheduler_decay_steps,
+        )
+
+    # Each pairs-dataset frame already carries its chunks (see lerobot_prefflow.data.schema): no windowing.
+    @property
+    def observation_delta_indices(self) -> None:
+        return None
+
+    @property
+    def action_delta_indices(self) -> None:
+        return None
+
+    @property
+    def reward_delta_indices(self) -> None:
+        return None
