@@ -23,6 +23,7 @@ from lerobot.utils.constants import ACTION
 from ...backbone import PI05Backbone
 from ...base import BASE_WEIGHTS, BaseResolutionError, fingerprint_weights, load_frozen_base, resolve_base
 from ...data.schema import HUMAN_CHUNK, ROBOT_CHUNK, ROLE, ROLE_ANCHOR, ROLE_PAIR, check_pairs_features
+from ...hub import PrefflowHubMixin
 from ...guidance import GuidanceStats, rerank_chunks, sample_guided_chunk
 from ...losses import (
     bradley_terry_loss,
@@ -48,7 +49,7 @@ def flipped_pairs(indices: Tensor, fraction: float, seed: int) -> Tensor:
     return mixed.double() / float(1 << 32) < fraction
 
 
-class PrefflowPolicy(PreTrainedPolicy):
+class PrefflowPolicy(PrefflowHubMixin, PreTrainedPolicy):
     """A frozen pi05 guided by a preference scorer learned from human takeovers."""
 
     config_class = PrefflowConfig
