@@ -4,11 +4,11 @@ Observation: ``{"pixels": {"wrist", "front", "side"}: (H, W, 3) uint8, "agent_po
 ``agent_pos = [tip x, y, z, yaw, tip vx, vy, vz, wrist fx, fy, fz]`` (metres, rad, m/s, newtons; the force is
 the contact load carried by the wrist, in the world frame, so pressing down on the board gives fz > 0).
 Action: ``[x, y, z, yaw]``, an absolute target for the peg tip. The env limits the change per step to
-``MAX_STEP_POS`` / ``MAX_STEP_YAW`` relative to the previous target and clips to the workspace.
+``MAX_STEP_POS`` (x, y) / ``MAX_STEP_Z`` / ``MAX_STEP_YAW`` relative to the previous target and clips to the workspace.
 ``info`` (reset and every step): ``is_success``, ``insertion_depth`` (m the tip is below the board top),
 ``lateral_err`` (m, tip to port centre), ``yaw_err`` (rad, wrapped by the connector's symmetry), and
 ``misalignment`` (m, see :func:`lerobot_prefflow.sim.tasks.misalignment`).
-Success = seated (depth >= port depth - 1.5 mm) while aligned within the clearance (+0.3 mm slack);
+Success = seated (depth >= port depth - 1.5 mm) while aligned within the clearance (+0.15 mm slack);
 the episode terminates on success. A jammed peg sits at depth <= 0 and so never counts.
 """
 
@@ -30,9 +30,12 @@ from gymnasium import spaces  # noqa: E402
 from lerobot_prefflow.sim import scene  # noqa: E402
 from lerobot_prefflow.sim.tasks import get_split, get_task, misalignment, wrap_angle  # noqa: E402
 
-MAX_STEP_POS = 0.01  # m per control step (0.3 m/s)
+MAX_STEP_POS = 0.01  # m per control step in x and y (0.3 m/s)
+MAX_STEP_Z = 0.002  # m per control step in z (6 cm/s). Faster descents let the soft contact "capture" a peg
+#                     that overlaps the port rim by less than one substep's travel; at 2 mm/step an offset above
+#                     ~1.1-1.2 x clearance jams (1 cm/step: ~1.7 x), so the clearance stays the precision knob.
 MAX_STEP_YAW = 0.1  # rad per control step
-SUCCESS_ALIGN_SLACK = 0.0003  # m beyond the clearance still counted as aligned (contact compliance)
+SUCCESS_ALIGN_SLACK = 0.00015  # m beyond the clearance still counted as aligned (contact compliance)
 STATE_NAMES = ["x", "y", "z", "yaw", "vx", "vy", "vz", "fx", "fy", "fz"]
 ACTION_NAMES = ["x", "y", "z", "yaw"]
 
@@ -239,7 +242,7 @@ class PrefFlowInsertionEnv(gym.Env):
             raise ValueError(f"action must have 4 values [x, y, z, yaw], got shape {action.shape}")
         if not np.all(np.isfinite(action)):
             action = self._target.copy()
-        lim = np.array([MAX_STEP_POS] * 3 + [MAX_STEP_YAW])
+        lim = np.array([MAX_STEP_POS, MAX_STEP_POS, MAX_STEP_Z, MAX_STEP_YAW])
         target = np.clip(action, self._target - lim, self._target + lim)
         target = np.clip(target, self._ctrl_lo, self._ctrl_hi)
         self._target = target

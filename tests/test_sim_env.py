@@ -1,0 +1,253 @@
+"""The insertion env, its geometry, the scripted expert and the LeRobot EnvConfig (CPU, offline, fast)."""
+
+from __future__ import annotations
+
+import hashlib
+import subprocess
+import sys
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import lerobot_prefflow.sim as sim
+from lerobot_prefflow.sim import seeds
+from lerobot_prefflow.sim.env import MAX_STEP_POS, MAX_STEP_YAW, MAX_STEP_Z, PrefFlowInsertionEnv
+from lerobot_prefflow.sim.expert import ScriptedExpert, run_expert_episode
+from lerobot_prefflow.sim.scene import BOARD_HALF, board_boxes, port_rects
+from lerobot_prefflow.sim.tasks import TASK_SPECS, TASKS
+
+INFO_KEYS = {"is_success", "insertion_depth", "lateral_err", "yaw_err"}
+
+
+@pytest.fixture(scope="module")
+def state_envs():
+    envs = {t: gym.make(sim.gym_id(t), observation_type="agent_pos") for t in TASKS}
+    yield envs
+    for e in envs.values():
+        e.close()
+
+
+def test_observation_action_info_contract():
+    env = gym.make(sim.gym_id("usb"))
+    try:
+        obs, info = env.reset(seed=0)
+        assert set(obs) == {"pixels", "agent_pos"}
+        assert set(obs["pixels"]) == {"wrist", "front", "side"}
+        for img in obs["pixels"].values():
+            assert img.shape == (64, 64, 3) and img.dtype == np.uint8
+        assert obs["agent_pos"].shape == (10,) and obs["agent_pos"].dtype == np.float32
+        assert INFO_KEYS <= set(info) and info["is_success"] is False
+        assert env.action_space.shape == (4,)
+        assert env._max_episode_steps == sim.DEFAULT_EPISODE_LENGTH
+        base = env.unwrapped
+        assert base.task == base.task_description == "insert the usb connector into the port"
+        frame = env.render()
+        assert frame.shape == (64, 64, 3) and frame.dtype == np.uint8
+        obs2, reward, term, trunc, info2 = env.step(base.target)
+        assert INFO_KEYS <= set(info2) and reward == 0.0 and not term and not trunc
+        # the wrist image differs between cameras (three distinct views)
+        assert not np.array_equal(obs["pixels"]["wrist"], obs["pixels"]["front"])
+    finally:
+        env.close()
+    assert env.unwrapped._renderer is None
+
+
+def test_image_size_is_configurable():
+    env = PrefFlowInsertionEnv(task="sata", image_size=32)
+    try:
+        obs, _ = env.reset(seed=1)
+        assert obs["pixels"]["side"].shape == (32, 32, 3)
+    finally:
+        env.close()
+
+
+def test_action_is_rate_limited_and_clipped():
+    env = PrefFlowInsertionEnv(task="usb", observation_type="agent_pos")
+    env.reset(seed=0)
+    before = env.target
+    env.step(np.array([1.0, -1.0, 1.0, 3.0]))
+    delta = env.target - before
+    assert np.allclose(np.abs(delta[:2]), MAX_STEP_POS) and np.isclose(abs(delta[2]), MAX_STEP_Z)
+    assert np.isclose(abs(delta[3]), MAX_STEP_YAW)
+    for _ in range(80):
+        env.step(np.array([1.0, -1.0, 1.0, 3.0]))
+    assert env.target[0] == pytest.approx(0.07) and env.target[1] == pytest.approx(-0.07)
+
+
+@pytest.mark.parametrize("task", TASKS)
+def test_expert_succeeds_on_fixed_seeds(task, state_envs):
+    env = state_envs[task]
+    results = []
+    for split in ("demo", "deploy"):
+        env_split = gym.make(sim.gym_id(task), observation_type="agent_pos", split=split)
+        results += [run_expert_episode(env_split, s) for s in seeds.episode_seeds("validation", 10)]
+        env_split.close()
+    assert all(r["success"] for r in results), [r["seed"] for r in results if not r["success"]]
+    assert max(r["steps"] for r in results) < 150  # well inside the 300-step limit
+    assert env is not None
+
+
+@pytest.mark.parametrize("task", TASKS)
+def test_expert_recovers_from_jammed_and_misaligned_states(task, state_envs):
+    env = state_envs[task]
+    base = env.unwrapped
+    spec = TASK_SPECS[task]
+    rng = np.random.default_rng(0)
+    for k in range(6):
+        env.reset(seed=1000 + k)
+        px, py, pyaw = base.port_pose
+        if k % 2 == 0:  # pressed onto the board, 2-4 clearances off
+            ang = rng.uniform(0, 2 * np.pi)
+            d = rng.uniform(2, 4) * spec.clearance
+            start = [px + d * np.cos(ang), py + d * np.sin(ang), 0.0, pyaw]
+        else:  # right above the port, yawed beyond the limit
+            start = [px, py, 0.0005, pyaw + rng.choice([-1, 1]) * 3 * spec.yaw_limit]
+        env.reset(seed=1000 + k, options={"start": start})
+        for _ in range(10):  # a policy keeps pushing: the peg is jammed
+            _, _, term, _, info = env.step(np.array(start) - [0, 0, 0.004, 0])
+        assert not term and not info["is_success"]
+        assert info["insertion_depth"] < 0.001
+        expert = ScriptedExpert(spec, seed=k)
+        expert.takeover(base.privileged_state())
+        for _ in range(250):
+            _, _, term, _, info = env.step(expert.act(base.privileged_state()))
+            if term:
+                break
+        assert info["is_success"], (task, k, info)
+
+
+@pytest.mark.parametrize("task", TASKS)
+def test_blocked_or_misaligned_peg_is_never_success(task, state_envs):
+    env = state_envs[task]
+    base = env.unwrapped
+    spec = TASK_SPECS[task]
+    for offset, yaw in [(1.3 * spec.clearance, 0.0), (0.0, 1.5 * spec.yaw_limit), (0.004, 0.0)]:
+        env.reset(seed=7)
+        px, py, pyaw = base.port_pose
+        start = np.array([px + offset, py, 0.003, pyaw + yaw])
+        env.reset(seed=7, options={"start": start})
+        for i in range(60):  # push straight down, as hard as the actuators allow
+            _, _, term, _, info = env.step(np.array([start[0], start[1], -0.02, start[3]]))
+            assert not term and not info["is_success"]
+        assert info["insertion_depth"] < 0.0005  # sitting on the board top
+        assert base.wrist_force()[2] > 10.0  # and pressing on it
+    # Teleport the tip to full depth but outside the port (inside the board material): still not a success.
+    env.reset(seed=7)
+    px, py, pyaw = base.port_pose
+    base.data.qpos[:4] = [px + spec.x_max + 0.01, py, -spec.depth, pyaw]
+    import mujoco
+
+    mujoco.mj_forward(base.model, base.data)
+    err = base.port_errors()
+    assert err["insertion_depth"] >= spec.depth - 1e-6 and not base._is_success()
+    # ...while the aligned, seated pose is one.
+    base.data.qpos[:4] = [px, py, -spec.depth, pyaw]
+    mujoco.mj_forward(base.model, base.data)
+    assert base._is_success()
+
+
+def _rollout_hash(task: str, seed: int, n: int = 40) -> str:
+    env = PrefFlowInsertionEnv(task=task)
+    h = hashlib.sha256()
+    try:
+        obs, _ = env.reset(seed=seed)
+        expert = ScriptedExpert(env.spec_task, seed=seed)
+        expert.reset(env.privileged_state())
+        for _ in range(n):
+            for cam in ("wrist", "front", "side"):
+                h.update(obs["pixels"][cam].tobytes())
+            h.update(env.data.qpos.tobytes())
+            obs, *_ = env.step(expert.act(env.privileged_state()))
+    finally:
+        env.close()
+    return h.hexdigest()
+
+
+def test_seeded_runs_are_bit_identical():
+    a, b = _rollout_hash("charger", 3), _rollout_hash("charger", 3)
+    assert a == b
+    assert _rollout_hash("charger", 4) != a
+
+
+def test_reset_uses_only_the_seed():
+    env = PrefFlowInsertionEnv(task="usb", observation_type="agent_pos")
+    env.reset(seed=11)
+    p1 = env.port_pose.copy()
+    env.reset(seed=12)
+    env.reset(seed=11)
+    assert np.array_equal(env.port_pose, p1)
+    deploy = PrefFlowInsertionEnv(task="usb", split="deploy", observation_type="agent_pos")
+    poses = np.array([deploy.reset(seed=s) and deploy.port_pose for s in range(200)])
+    demo_poses = np.array([env.reset(seed=s) and env.port_pose for s in range(200)])
+    assert np.abs(demo_poses[:, :2]).max() <= 0.015 and np.abs(poses[:, :2]).max() > 0.02
+    assert np.abs(poses[:, 2]).max() > np.abs(demo_poses[:, 2]).max()
+
+
+@pytest.mark.parametrize("task", TASKS)
+def test_board_boxes_tile_the_board_minus_the_port(task):
+    holes = port_rects(TASK_SPECS[task])
+    boxes = board_boxes(holes)
+    area = sum(4 * hx * hy for _, _, hx, hy in boxes)
+    # hole rects may overlap (e.g. ethernet's tab touches the body); sample the union on a grid
+    xs = np.linspace(-0.012, 0.012, 481)
+    xx, yy = np.meshgrid(xs, xs)
+    inside = np.zeros_like(xx, dtype=bool)
+    for r in holes:
+        inside |= (np.abs(xx - r.cx) < r.hx) & (np.abs(yy - r.cy) < r.hy)
+    hole_area = inside.mean() * 0.024**2
+    assert area + hole_area == pytest.approx((2 * BOARD_HALF) ** 2, rel=1e-3)
+    for cx, cy, hx, hy in boxes:  # no box intrudes into the port
+        for r in holes:
+            assert abs(cx - r.cx) >= hx + r.hx - 1e-12 or abs(cy - r.cy) >= hy + r.hy - 1e-12
+
+
+def test_seed_ranges_are_disjoint():
+    ranges = [set(seeds.episode_seeds(p, 1000)) for p in seeds.SEED_BASES]
+    for i in range(len(ranges)):
+        for j in range(i + 1, len(ranges)):
+            assert not ranges[i] & ranges[j]
+    assert seeds.seed_purpose(seeds.EVAL_SEED_BASE + 5) == "evaluation"
+    with pytest.raises(ValueError, match="outside"):
+        seeds.episode_seeds("demos", 10, offset=seeds.SEED_RANGE_SIZE)
+
+
+def test_env_config_features_and_vector_env():
+    from lerobot.envs.utils import env_to_policy_features, preprocess_observation
+
+    from lerobot_prefflow.sim.configuration import PrefFlowInsertionEnvConfig
+
+    cfg = PrefFlowInsertionEnvConfig(task="ethernet", episode_length=20, split="deploy")
+    assert cfg.type == "prefflow_insertion" and cfg.gym_id == "prefflow_insertion/ethernet"
+    pf = env_to_policy_features(cfg)
+    assert pf["observation.state"].shape == (10,) and pf["action"].shape == (4,)
+    assert {k: v.shape for k, v in pf.items() if k.startswith("observation.images")} == {
+        f"observation.images.{c}": (3, 64, 64) for c in ("wrist", "front", "side")
+    }
+    vec = cfg.create_envs(n_envs=2, use_async_envs=False)["prefflow_insertion"][0]
+    try:
+        obs, info = vec.reset(seed=[0, 1])
+        assert list(vec.call("_max_episode_steps")) == [20, 20]
+        assert list(vec.call("task_description")) == ["insert the ethernet cable into the port"] * 2
+        batch = preprocess_observation(obs)
+        assert batch["observation.images.front"].shape == (2, 3, 64, 64)
+        assert batch["observation.state"].shape == (2, 10)
+        _, _, _, _, info = vec.step(np.stack([vec.envs[i].unwrapped.target for i in range(2)]))
+        assert info["is_success"].shape == (2,)
+        assert vec.envs[0].unwrapped.split == "deploy"
+    finally:
+        vec.close()
+    with pytest.raises(ValueError, match="ethernet"):
+        PrefFlowInsertionEnvConfig(task="hdmi")
+
+
+def test_configuration_module_imports_without_mujoco():
+    code = (
+        "import sys; import lerobot_prefflow.sim.configuration as c; "
+        "assert 'mujoco' not in sys.modules, 'mujoco imported'; "
+        "from lerobot.envs.configs import EnvConfig; "
+        "assert EnvConfig.get_choice_class('prefflow_insertion') is c.PrefFlowInsertionEnvConfig; print('ok')"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip().endswith("ok")
