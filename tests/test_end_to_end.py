@@ -1,0 +1,110 @@
+"""The real console scripts, in subprocesses, as a user runs them: LeRobot's plugin discovery must find prefflow.
+
+lerobot-train trains `pi05_small` on simulated expert demos and a `prefflow` scorer on a pairs dataset;
+lerobot-eval deploys the trained scorer on the simulated insertion env.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+from safetensors import safe_open
+
+SIM_CAMERAS = ["observation.images.wrist", "observation.images.front", "observation.images.side"]
+BIN = Path(sys.executable).parent
+
+
+def run(cmd: list[str], cwd: Path, timeout: int = 600) -> subprocess.CompletedProcess:
+    env = dict(os.environ, HF_HUB_OFFLINE="1", HF_LEROBOT_HOME=str(cwd / "lerobot_home"), MUJOCO_GL="egl",
+               WANDB_MODE="disabled")
+    proc = subprocess.run(cmd, cwd=cwd, env=env, capture_output=True, text=True, timeout=timeout)
+    assert proc.returncode == 0, f"{cmd[0]} failed ({proc.returncode}):\n{proc.stdout[-3000:]}\n{proc.stderr[-6000:]}"
+    return proc
+
+
+TRAIN_FLAGS = ["--policy.device=cpu", "--policy.push_to_hub=false", "--wandb.enable=false", "--num_workers=0",
+               "--log_freq=1"]
+
+
+@pytest.fixture(scope="module")
+def sim_base(tmp_path_factory) -> Path:
+    from lerobot_prefflow.policies.pi05_small.checkpoint import write_pi05_small_checkpoint
+
+    return write_pi05_small_checkpoint(tmp_path_factory.mktemp("simbase") / "base", SIM_CAMERAS, 10, 4)
+
+
+@pytest.fixture(scope="module")
+def trained_scorer(tmp_path_factory, sim_base) -> Path:
+    from lerobot_prefflow.data.synthetic import write_synthetic_pairs_dataset
+
+    work = tmp_path_factory.mktemp("train")
+    write_synthetic_pairs_dataset(work / "pairs", camera_keys=tuple(SIM_CAMERAS), episodes=4, frames_per_episode=6)
+    run([str(BIN / "lerobot-train"), "--policy.type=prefflow", f"--policy.base_path={sim_base}",
+         "--dataset.repo_id=local/pairs", f"--dataset.root={work / 'pairs'}", f"--output_dir={work / 'out'}",
+         "--steps=3", "--save_freq=3", "--batch_size=8", *TRAIN_FLAGS], cwd=work)
+    return work / "out" / "checkpoints" / "last" / "pretrained_model"
+
+
+def test_lerobot_train_writes_a_scorer_only_checkpoint(trained_scorer, sim_base):
+    files = {p.name for p in trained_scorer.iterdir()}
+    assert {"config.json", "model.safetensors", "policy_preprocessor.json", "policy_postprocessor.json",
+            "train_config.json"} <= files
+    with safe_open(str(trained_scorer / "model.safetensors"), "pt") as fh:
+        assert all(k.startswith("scorer.") for k in fh.keys())
+    config = json.loads((trained_scorer / "config.json").read_text())
+    assert config["type"] == "prefflow" and config["base_path"] == str(sim_base)
+    steps = json.loads((trained_scorer.parent / "training_state" / "training_step.json").read_text())
+    assert steps["step"] == 3
+
+
+def test_trained_checkpoint_reloads_and_samples(trained_scorer):
+    from lerobot.policies.factory import make_pre_post_processors
+
+    from lerobot_prefflow.policies.prefflow.modeling_prefflow import PrefflowPolicy
+
+    from .conftest import raw_batch
+
+    policy = PrefflowPolicy.from_pretrained(trained_scorer)
+    pre, post = make_pre_post_processors(policy.config, pretrained_path=str(trained_scorer))
+    raw = raw_batch(2)
+    raw["observation.images.side"] = torch.rand(2, 3, 64, 64)
+    with torch.inference_mode():
+        action = post(policy.select_action(pre(raw)))
+    assert action.shape == (2, 4) and torch.isfinite(action).all()
+    assert len(policy._action_queue) == policy.config.n_action_steps - 1
+
+
+def test_lerobot_eval_deploys_the_scorer_on_the_sim(trained_scorer, tmp_path):
+    run([str(BIN / "lerobot-eval"), f"--policy.path={trained_scorer}", "--policy.device=cpu",
+         "--env.type=prefflow_insertion", "--env.task=usb", "--env.episode_length=20", "--eval.n_episodes=2",
+         "--eval.batch_size=1", f"--output_dir={tmp_path / 'eval'}"], cwd=tmp_path)
+    info = json.loads((tmp_path / "eval" / "eval_info.json").read_text())
+    overall = info["overall"]
+    assert overall["n_episodes"] == 2
+    assert 0.0 <= overall["pc_success"] <= 100.0
+
+
+def test_lerobot_train_trains_pi05_small_on_sim_demos(tmp_path):
+    from lerobot_prefflow.sim.recording import record_demos
+
+    record_demos("usb", 2, tmp_path / "demos", repo_id="local/demos_usb")
+    run([str(BIN / "lerobot-train"), "--policy.type=pi05_small", "--dataset.repo_id=local/demos_usb",
+         f"--dataset.root={tmp_path / 'demos'}", f"--output_dir={tmp_path / 'out'}", "--steps=2", "--save_freq=2",
+         "--batch_size=4", *TRAIN_FLAGS], cwd=tmp_path)
+    ckpt = tmp_path / "out" / "checkpoints" / "last" / "pretrained_model"
+    config = json.loads((ckpt / "config.json").read_text())
+    assert config["type"] == "pi05_small"
+    pre = json.loads((ckpt / "policy_preprocessor.json").read_text())
+    assert "pi05_small_tokenizer_processor" in {s.get("registry_name") for s in pre["steps"]}
+    # the trained checkpoint is a valid prefflow base
+    from .conftest import make_policy
+
+    assert make_policy(ckpt).backbone.action_dim == 4
+    shutil.rmtree(tmp_path / "out")

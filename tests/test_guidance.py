@@ -1,0 +1,139 @@
+"""Guided sampling: exact base reproduction at λ = 0, the direction of guidance, and its edge cases."""
+
+import pytest
+import torch
+from torch import nn
+
+from lerobot_prefflow.backbone import PI05Backbone
+from lerobot_prefflow.guidance import GuidanceStats, make_guided_denoise_fn, preference_gradient, sample_guided_chunk
+
+
+class TargetScorer(nn.Module):
+    """F(s, a) = −‖a − target‖² / K: its optimum is known, so guidance must pull â0 towards `target`."""
+
+    def __init__(self, target: torch.Tensor, scale: float = 1.0):
+        super().__init__()
+        self.target = target
+        self.scale = scale
+
+    def project_context(self, tokens):
+        return tokens
+
+    def forward(self, context, mask, actions):
+        return -self.scale * (actions - self.target).square().sum((1, 2)) / actions.shape[1]
+
+
+class NaNScorer(TargetScorer):
+    def forward(self, context, mask, actions):
+        out = super().forward(context, mask, actions)
+        return out * torch.tensor([float("nan")] + [1.0] * (out.shape[0] - 1))
+
+
+def test_lambda_zero_is_bit_identical_to_pi05(policy, batch):
+    noise = torch.randn(4, 50, 32, generator=torch.Generator().manual_seed(3))
+    expected = policy.base.predict_action_chunk(batch, noise=noise.clone())
+    policy.config.guidance_weight = 0.0
+    try:
+        got = policy.predict_action_chunk(batch, noise=noise.clone())
+    finally:
+        policy.config.guidance_weight = 1.0
+    assert torch.equal(got, expected)
+
+
+def test_guidance_moves_samples_towards_the_scorer_optimum(policy, batch):
+    backbone = PI05Backbone(policy.base)
+    encoded = backbone.encode(batch)
+    target = torch.full((1, 10, 4), 0.7)
+    noise = torch.randn(4, 50, 32, generator=torch.Generator().manual_seed(0))
+    plain = sample_guided_chunk(backbone, encoded, TargetScorer(target), 0.0, 10, noise=noise.clone())
+    guided = sample_guided_chunk(backbone, encoded, TargetScorer(target), 20.0, 10, noise=noise.clone())
+    err_plain = (plain[:, :10, :4] - target).square().mean()
+    err_guided = (guided[:, :10, :4] - target).square().mean()
+    assert err_guided < 0.5 * err_plain
+
+
+def test_only_first_k_steps_and_real_dims_are_guided(policy, batch):
+    backbone = PI05Backbone(policy.base)
+    encoded = backbone.encode(batch)
+    x_t = torch.randn(4, 50, 32)
+    t = torch.full((4,), 0.6)
+    base_v = backbone.velocity(encoded, x_t, t)
+    guided_fn = make_guided_denoise_fn(backbone, encoded, TargetScorer(torch.ones(1, 10, 4)), 1.0, 10)
+    delta = guided_fn(x_t, t) - base_v
+    assert delta[:, :10, :4].abs().min() > 0
+    assert torch.equal(delta[:, 10:], torch.zeros_like(delta[:, 10:]))
+    assert torch.equal(delta[:, :, 4:], torch.zeros_like(delta[:, :, 4:]))
+    # v' = v − λ∇F(â0) with â0 = x_t − t·v and ∇F = −2(â0 − target)/K
+    clean = x_t - 0.6 * base_v
+    expected = base_v[:, :10, :4] - 1.0 * (-2.0 * (clean[:, :10, :4] - 1.0) / 10)
+    assert torch.allclose(guided_fn(x_t, t)[:, :10, :4], expected, atol=1e-5)
+
+
+def test_guidance_works_inside_inference_mode(policy, batch):
+    noise = torch.randn(4, 50, 32, generator=torch.Generator().manual_seed(5))
+    outside = policy.predict_action_chunk(batch, noise=noise.clone())
+    with torch.inference_mode():
+        inside = policy.predict_action_chunk(batch, noise=noise.clone())
+    assert torch.allclose(inside, outside, atol=1e-6)
+    assert len(policy.last_guidance_stats.grad_norms) == policy.backbone.num_inference_steps
+
+
+def test_non_finite_gradient_leaves_the_step_unguided_and_is_counted(policy, batch):
+    backbone = PI05Backbone(policy.base)
+    encoded = backbone.encode(batch)
+    noise = torch.randn(4, 50, 32, generator=torch.Generator().manual_seed(0))
+    stats = GuidanceStats()
+    target = torch.full((1, 10, 4), 0.7)
+    out = sample_guided_chunk(backbone, encoded, NaNScorer(target), 0.5, 10, noise=noise.clone(), stats=stats)
+    plain = sample_guided_chunk(backbone, encoded, TargetScorer(target), 0.0, 10, noise=noise.clone())
+    guided = sample_guided_chunk(backbone, encoded, TargetScorer(target), 0.5, 10, noise=noise.clone())
+    assert torch.isfinite(out).all()
+    assert stats.non_finite_steps == backbone.num_inference_steps  # sample 0 at every step
+    assert torch.allclose(out[0], plain[0], atol=1e-6)  # sample 0 left unguided
+    assert torch.allclose(out[1:], guided[1:], atol=1e-6)  # the others guided as usual
+
+
+def test_guidance_norm_cap(policy, batch):
+    backbone = PI05Backbone(policy.base)
+    encoded = backbone.encode(batch)
+    x_t, t = torch.randn(4, 50, 32), torch.full((4,), 0.5)
+    stats = GuidanceStats()
+    fn = make_guided_denoise_fn(backbone, encoded, TargetScorer(torch.ones(1, 10, 4), 100.0), 1.0, 10,
+                                max_guidance_norm=0.1, stats=stats)
+    delta = fn(x_t, t) - backbone.velocity(encoded, x_t, t)
+    assert delta.flatten(1).norm(dim=1).max().item() == pytest.approx(0.1, rel=1e-4)
+    assert stats.clipped_steps == 4
+
+
+def test_preference_gradient_from_inference_tensors():
+    scorer = TargetScorer(torch.zeros(1, 2, 1))
+    with torch.inference_mode():
+        actions = torch.ones(1, 2, 1)
+        grads = preference_gradient(scorer, torch.zeros(1, 1, 1), torch.ones(1, 1, dtype=torch.bool), actions)
+    assert grads.flatten().tolist() == pytest.approx([-1.0, -1.0])  # −2(a − 0)/K with K = 2
+
+
+def test_prefix_is_encoded_once_per_chunk(policy, batch):
+    before = policy.backbone.prefix_encodes
+    policy.predict_action_chunk(batch)
+    assert policy.backbone.prefix_encodes - before == 1
+    policy.config.inference_mode = "rerank"
+    try:
+        chunk = policy.predict_action_chunk(batch)
+    finally:
+        policy.config.inference_mode = "guided"
+    assert policy.backbone.prefix_encodes - before == 2
+    assert chunk.shape == (4, 50, 4)
+
+
+def test_rerank_returns_the_best_candidate(policy, batch):
+    from lerobot_prefflow.guidance import rerank_chunks
+
+    backbone = policy.backbone
+    encoded = backbone.encode(batch)
+    target = torch.full((1, 10, 4), 0.7)
+    noise = torch.randn(4 * 5, 50, 32, generator=torch.Generator().manual_seed(2))
+    chunks, scores = rerank_chunks(backbone, encoded, TargetScorer(target), 5, 10, noise=noise)
+    assert scores.shape == (4, 5)
+    best_scores = TargetScorer(target)(None, None, chunks[:, :10, :4])
+    assert torch.allclose(best_scores, scores.max(dim=1).values, atol=1e-5)
