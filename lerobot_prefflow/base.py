@@ -11,6 +11,7 @@ import hashlib
 import json
 import logging
 import os
+import re
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -35,6 +36,56 @@ class ResolvedBase:
     path: Path  # a local folder holding config.json, model.safetensors and the processor files
     reference: str  # what the user gave (path or Hub id)
     revision: str | None
+    commit: str | None = None  # the Hub commit the snapshot came from (None for a local folder)
+
+    @property
+    def is_hub(self) -> bool:
+        return self.commit is not None
+
+
+def looks_like_hub_id(reference: str | os.PathLike | None) -> bool:
+    """`user/name` (or `name`) that is not an existing local path and not path-like."""
+    if reference is None:
+        return False
+    text = str(reference)
+    if not text or text.startswith((".", "/", "~")) or Path(text).expanduser().exists():
+        return False
+    return re.fullmatch(r"[A-Za-z0-9][\w.-]*(/[\w.-]+)?", text) is not None and text.count("/") <= 1
+
+
+def describe_base(reference: str | None, revision: str | None = None, fingerprint: str | None = None) -> str:
+    """How a user should read the base a scorer needs, for error messages and the model card."""
+    text = f"`{reference}`" if reference else "(no base recorded)"
+    if revision:
+        text += f" at revision `{revision}`"
+    if fingerprint:
+        text += f" (weights {fingerprint})"
+    return text
+
+
+def local_copy_hint(reference: str | None, revision: str | None = None) -> str:
+    """The two ways to give a scorer its base: download it into the Hub cache, or point at a local copy."""
+    hint = ("Point the scorer at a local copy of that checkpoint (its `pretrained_model` folder) with "
+            "`--policy.base_path=/path/to/base` (lerobot-eval, lerobot-train) or `load_scorer(..., base_path=...)`")
+    if looks_like_hub_id(reference):
+        rev = f" --revision {revision}" if revision else ""
+        hint = (f"Download it once while online (`hf download {reference}{rev} --include '*.json' "
+                f"'*.safetensors'`), or p" + hint[1:])
+    return hint + "."
+
+
+def fingerprint_mismatch_message(expected: str, found: str, reference: str | None,
+                                 revision: str | None = None, recorded: str | None = None) -> str:
+    """The error for a base whose weights are not the ones the scorer was trained on."""
+    where = describe_base(reference, revision)
+    needed = f" It was trained on {describe_base(recorded, None, expected)}." if recorded and recorded != reference \
+        else ""
+    return (
+        f"Base fingerprint mismatch: this scorer was trained on a base with weights {expected}, but the base at "
+        f"{where} has weights {found}.{needed} A scorer reads its base's tokens and normalised actions, so on "
+        f"another base its guidance is meaningless. {local_copy_hint(recorded or reference, None)} Only if you know "
+        "the two bases are equivalent, pass `--policy.allow_base_mismatch=true`."
+    )
 
 
 def resolve_base(reference: str | os.PathLike | None, revision: str | None = None) -> ResolvedBase:
@@ -55,8 +106,13 @@ def resolve_base(reference: str | os.PathLike | None, revision: str | None = Non
                 "`pretrained_model` folder of a checkpoint (e.g. outputs/train/<run>/checkpoints/last/pretrained_model)."
             )
         return ResolvedBase(local.resolve(), str(reference), revision)
-    if local.exists() or str(reference).startswith((".", "/", "~")):
+    if local.exists():
         raise BaseResolutionError(f"Base path {reference} is not a folder. Point it at a checkpoint folder.")
+    if not looks_like_hub_id(reference):
+        raise BaseResolutionError(
+            f"The base folder {describe_base(str(reference), revision)} does not exist on this machine (a scorer "
+            f"records the local path its base had when it was trained). {local_copy_hint(str(reference))}"
+        )
 
     from huggingface_hub import snapshot_download
     from huggingface_hub.errors import HFValidationError, LocalEntryNotFoundError
@@ -75,7 +131,9 @@ def resolve_base(reference: str | os.PathLike | None, revision: str | None = Non
             f"Could not resolve base `{reference}` (revision {revision or 'main'}): {err}. {hint} point "
             "`--policy.base_path` at a local copy of the checkpoint."
         ) from err
-    return ResolvedBase(Path(folder), str(reference), revision)
+    folder = Path(folder)
+    commit = folder.name if folder.parent.name == "snapshots" else None
+    return ResolvedBase(folder, str(reference), revision, commit)
 
 
 def _fingerprint_cache() -> Path:
