@@ -13,6 +13,7 @@ skips it; the output folder itself only appears, complete, at the very end. See 
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import logging
@@ -432,6 +433,37 @@ def _frame(item: dict, cameras, features: dict, human: np.ndarray, robot: np.nda
     return row
 
 
+@contextlib.contextmanager
+def _single_frame_stats_fix():
+    """LeRobot 0.6.1's `get_feature_stats` reduces an (N, K, A) feature to (A,) stats when N ≥ 2 but keeps
+    (K, A) when N = 1, so a 1-frame episode (a takeover segment of exactly K frames) breaks `aggregate_stats`.
+    While writing, stats of such an episode are computed on its frame taken twice: same min/max/mean/std/quantiles,
+    the shapes of the N ≥ 2 path; the count stays 1."""
+    import lerobot.datasets.dataset_writer as writer_mod
+
+    original = writer_mod.compute_episode_stats
+
+    def patched(episode_data, features, *args, **kwargs):
+        data = dict(episode_data)
+        fixed = []
+        for key, value in data.items():
+            ft = features.get(key, {})
+            if ft.get("dtype") not in ("image", "video", "string", "language") and isinstance(value, np.ndarray) \
+                    and value.ndim > 2 and value.shape[0] == 1:
+                data[key] = np.concatenate([value, value])
+                fixed.append(key)
+        stats = original(data, features, *args, **kwargs)
+        for key in fixed:
+            stats[key]["count"] = np.array([1])
+        return stats
+
+    writer_mod.compute_episode_stats = patched
+    try:
+        yield
+    finally:
+        writer_mod.compute_episode_stats = original
+
+
 def write_output(cfg: PairsConfig, takeovers: Source, demos: Source | None, plan: Plan, work: Path, cameras,
                  action_dim: int, progress: bool) -> Path:
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
@@ -449,34 +481,43 @@ def write_output(cfg: PairsConfig, takeovers: Source, demos: Source | None, plan
     total = plan.stats["windows"] + plan.stats["anchors"]
     bar = tqdm(total=total, desc="writing pairs dataset", unit="frame", disable=not progress, dynamic_ncols=True)
     by_episode = {ep.episode: ep for ep in takeovers.episodes}
-    try:
-        for unit in plan.units:
-            data = _load_unit(work, unit)
-            if data is None:
-                raise PairsError(f"The robot chunks of takeover episode {unit.episode} are missing from {work}; "
-                                 "re-run with --resume.")
-            ep = by_episode[unit.episode]
-            for i, s in enumerate(unit.starts):
-                item = takeovers.item(ep.rows[s], unit.episode, s)
-                ds.add_frame(_frame(item, cameras, features, data["human"][i], data["robot"][i], ROLE_PAIR,
-                                    int(data["seeds"][i]), unit.episode, s))
-                bar.update(1)
-            ds.save_episode()
-        if demos is not None:
-            demo_eps = {ep.episode: ep for ep in demos.episodes}
-            zeros = np.zeros((cfg.k, action_dim), dtype=np.float32)
-            for episode, starts in plan.anchors.items():
-                ep = demo_eps[episode]
-                for s in starts:
-                    item = demos.item(ep.rows[s], episode, s)
-                    ds.add_frame(_frame(item, cameras, features, chunk_at(ep.actions, s, cfg.k), zeros,
-                                        ROLE_ANCHOR, -1, episode, s))
-                    bar.update(1)
-                ds.save_episode()
-    finally:
+    with _single_frame_stats_fix():
+        try:
+            _write_episodes(cfg, takeovers, demos, plan, work, cameras, action_dim, features, ds, bar, by_episode)
+        except BaseException:
+            bar.close()
+            with contextlib.suppress(Exception):
+                ds.finalize()
+            raise
         bar.close()
         ds.finalize()
     return dest
+
+
+def _write_episodes(cfg, takeovers, demos, plan, work, cameras, action_dim, features, ds, bar, by_episode):
+    for unit in plan.units:
+        data = _load_unit(work, unit)
+        if data is None:
+            raise PairsError(f"The robot chunks of takeover episode {unit.episode} are missing from {work}; "
+                             "re-run with --resume.")
+        ep = by_episode[unit.episode]
+        for i, s in enumerate(unit.starts):
+            item = takeovers.item(ep.rows[s], unit.episode, s)
+            ds.add_frame(_frame(item, cameras, features, data["human"][i], data["robot"][i], ROLE_PAIR,
+                                int(data["seeds"][i]), unit.episode, s))
+            bar.update(1)
+        ds.save_episode()
+    if demos is not None:
+        demo_eps = {ep.episode: ep for ep in demos.episodes}
+        zeros = np.zeros((cfg.k, action_dim), dtype=np.float32)
+        for episode, starts in plan.anchors.items():
+            ep = demo_eps[episode]
+            for s in starts:
+                item = demos.item(ep.rows[s], episode, s)
+                ds.add_frame(_frame(item, cameras, features, chunk_at(ep.actions, s, cfg.k), zeros,
+                                    ROLE_ANCHOR, -1, episode, s))
+                bar.update(1)
+            ds.save_episode()
 
 
 def render_card(values: dict) -> str:

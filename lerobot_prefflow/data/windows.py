@@ -78,9 +78,9 @@ def chunk_at(actions: np.ndarray, start: int, k: int) -> np.ndarray:
 
 def pair_seed(base_seed: int, episode: int, frame: int) -> int:
     """The noise seed of the pair at (`episode`, `frame`): a function of those numbers only (not of sharding,
-    batching or resume), in [0, 2**63)."""
+    batching or resume), in [0, 2**52) so that it survives LeRobot's float64 statistics exactly."""
     state = np.random.SeedSequence([int(base_seed), int(episode), int(frame)]).generate_state(2, dtype=np.uint32)
-    return int((int(state[0]) << 31) ^ int(state[1])) & ((1 << 63) - 1)
+    return ((int(state[0]) << 32) | int(state[1])) & ((1 << 52) - 1)
 
 
 def length_histogram(lengths: Iterable[int], k: int) -> list[tuple[str, int]]:
