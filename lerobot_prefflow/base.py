@@ -43,6 +43,12 @@ class ResolvedBase:
         return self.commit is not None
 
 
+def hub_offline() -> bool:
+    from huggingface_hub import constants
+
+    return bool(constants.HF_HUB_OFFLINE) or os.environ.get("HF_HUB_OFFLINE", "0").upper() in ("1", "ON", "YES", "TRUE")
+
+
 def looks_like_hub_id(reference: str | os.PathLike | None) -> bool:
     """`user/name` (or `name`) that is not an existing local path and not path-like."""
     if reference is None:
@@ -118,9 +124,12 @@ def resolve_base(reference: str | os.PathLike | None, revision: str | None = Non
     from huggingface_hub.errors import HFValidationError, LocalEntryNotFoundError
 
     try:
-        folder = snapshot_download(str(reference), revision=revision, allow_patterns=SAFE_FILE_PATTERNS)
+        # Offline, say so explicitly: huggingface_hub only consults the cache for a pinned commit when
+        # `local_files_only` is set (otherwise it tries to list the commit's files on the Hub and fails).
+        folder = snapshot_download(str(reference), revision=revision, allow_patterns=SAFE_FILE_PATTERNS,
+                                   local_files_only=hub_offline())
     except (LocalEntryNotFoundError, HFValidationError, OSError) as err:
-        offline = os.environ.get("HF_HUB_OFFLINE", "0") not in ("0", "", "false", "False")
+        offline = hub_offline()
         hint = (
             "HF_HUB_OFFLINE is set and the base is not in the local Hub cache; download it once online "
             "(`hf download " + str(reference) + "`) or"

@@ -37,6 +37,7 @@ from .base import (
     BaseResolutionError,
     describe_base,
     fingerprint_weights,
+    hub_offline,
     local_copy_hint,
     looks_like_hub_id,
     resolve_base,
@@ -438,6 +439,8 @@ def download_scorer(repo_id: str, revision: str | None = None, **hub_kwargs) -> 
 
     hub_kwargs = {k: v for k, v in hub_kwargs.items() if v is not None and k in
                   ("cache_dir", "token", "force_download", "local_files_only", "proxies")}
+    if hub_offline():  # see base.resolve_base: needed for pinned commits
+        hub_kwargs["local_files_only"] = True
     try:
         return Path(snapshot_download(repo_id, revision=revision, allow_patterns=SCORER_READ_PATTERNS, **hub_kwargs))
     except RevisionNotFoundError as err:
@@ -562,6 +565,7 @@ class PrefflowHubMixin:
         """Fetch only `*.json` + `*.safetensors` of the scorer (at `revision`), then LeRobot's loader on that
         folder; the base is resolved from the config (`base_path`/`base_revision`, overridable)."""
         source = str(pretrained_name_or_path)
+        label = kwargs.pop("hub_source", None) or source  # what the user asked for (load_scorer passes the repo id)
         hub_kwargs = {k: kwargs.pop(k) for k in ("cache_dir", "token", "force_download", "local_files_only",
                                                   "proxies", "resume_download") if k in kwargs}
         folder = Path(source) if Path(source).is_dir() else download_scorer(source, revision, **hub_kwargs)
@@ -572,7 +576,7 @@ class PrefflowHubMixin:
             return super().from_pretrained(folder, config=config, **kwargs)
         except BaseResolutionError as err:
             used = getattr(config, "base_path", None) if config is not None else recorded.get("base_path")
-            raise BaseResolutionError(f"{err}\n{base_needed_message(source, revision, recorded, used)}") from err
+            raise BaseResolutionError(f"{err}\n{base_needed_message(label, revision, recorded, used)}") from err
 
 
 def load_scorer(repo_id_or_path: str | Path, *, revision: str | None = None, base_path: str | None = None,
@@ -596,7 +600,8 @@ def load_scorer(repo_id_or_path: str | Path, *, revision: str | None = None, bas
     for key, value in config_overrides.items():
         setattr(config, key, value)
     config.pretrained_path = folder
-    policy = PrefflowPolicy.from_pretrained(folder, config=config)
+    policy = PrefflowPolicy.from_pretrained(folder, config=config, hub_source=source,
+                                            **({"revision": revision} if revision else {}))
     pre, post = make_pre_post_processors(config, pretrained_path=str(folder),
                                          preprocessor_overrides={"device_processor": {"device": str(config.device)}})
     return policy, pre, post
