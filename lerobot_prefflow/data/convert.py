@@ -602,8 +602,10 @@ def summary_table(stats: dict, k: int) -> str:
         ("skipped: episodes without takeover", stats["episodes_without_takeover"]),
         ("skipped: demo episodes shorter than K", stats["demo_episodes_shorter_than_k"]),
     ]
-    if "windows_per_s" in stats:
-        rows.append(("robot-chunk sampling", f"{stats['windows_per_s']:.1f} windows/s (this process)"))
+    if "windows_sampled" in stats:
+        rate = f", {stats['windows_per_s']:.1f} windows/s" if stats["windows_sampled"] else ""
+        rows.append(("robot-chunk sampling", f"{stats['windows_sampled']} windows in {stats['sampling_s']:.1f} s"
+                                             f"{rate} (main process; others sample their shards in parallel)"))
     width = max(len(r[0]) for r in rows)
     lines = ["", "prefflow-pairs summary", "-" * (width + 14)]
     lines += [f"{name:<{width}}  {value}" for name, value in rows]
@@ -737,8 +739,8 @@ def run(cfg: PairsConfig) -> dict:
     (dest / "README.md").write_text(render_card(card_values(cfg, takeovers, demos, plan, base, use_videos, n_out)))
     stats = dict(plan.stats)
     stats.update({"pairs_written": stats["windows"], "anchors_written": stats["anchors"], "output_episodes": n_out})
-    if timing["windows_sampled"]:
-        stats["windows_per_s"] = timing["windows_sampled"] / max(timing["sampling_s"], 1e-9)
+    stats["windows_sampled"], stats["sampling_s"] = timing["windows_sampled"], timing["sampling_s"]
+    stats["windows_per_s"] = timing["windows_sampled"] / max(timing["sampling_s"], 1e-9)
     (dest / "meta" / "prefflow_pairs.json").write_text(json.dumps(
         {"plan_id": plan_id, "plan": plan_record, "base": base,
          "stats": {k: v for k, v in stats.items() if k != "segment_lengths"}}, indent=1, default=str))

@@ -1,0 +1,72 @@
+"""Takeover segments, windows, anchors and seeds (pure functions, no LeRobot)."""
+
+import numpy as np
+import pytest
+
+from lerobot_prefflow.data.windows import (
+    Segment,
+    anchor_starts,
+    episode_windows,
+    format_histogram,
+    intervention_mask,
+    pair_seed,
+    segment_windows,
+    takeover_segments,
+)
+
+T, F = True, False
+
+
+def test_segments_mixed_episode_back_to_back_and_touching_the_end():
+    flags = [F] * 3 + [T] * 12 + [F] + [T] * 11  # two segments one frame apart; the second ends the episode
+    assert takeover_segments(flags) == [Segment(3, 15), Segment(16, 27)]
+    assert episode_windows(flags, k=10) == [3, 4, 5, 16, 17]
+
+
+def test_corrections_only_episode_is_one_segment():
+    assert takeover_segments([T] * 13) == [Segment(0, 13)]
+    assert episode_windows([T] * 13, k=10) == [0, 1, 2, 3]
+    assert episode_windows([T] * 10, k=10) == [0]  # exactly K: one window
+
+
+def test_segment_shorter_than_k_has_no_window():
+    assert episode_windows([F] * 4 + [T] * 9 + [F] * 3, k=10) == []
+    assert episode_windows([F] * 6, k=10) == []
+    assert takeover_segments([]) == []
+
+
+def test_windows_never_cross_segments():
+    flags = [T] * 6 + [F] + [T] * 6  # 12 takeover frames in total, but no 10 consecutive ones
+    assert episode_windows(flags, k=10) == []
+    assert episode_windows(flags, k=3) == [0, 1, 2, 3, 7, 8, 9, 10]
+
+
+def test_stride():
+    assert segment_windows(Segment(2, 20), k=10, stride=4) == [2, 6, 10]
+    assert anchor_starts(12, k=10) == [0, 1, 2]
+    assert anchor_starts(9, k=10) == []
+    assert anchor_starts(30, k=10, stride=10) == [0, 10, 20]
+    with pytest.raises(ValueError):
+        segment_windows(Segment(0, 5), k=0)
+
+
+def test_hil_serl_float_flags_and_column_shapes():
+    flags = np.array([[0.0], [1.0], [1.0], [0.0], [1.0]], dtype=np.float32)  # (T, 1) as HIL-SERL stores it
+    assert intervention_mask(flags).tolist() == [F, T, T, F, T]
+    assert takeover_segments(flags) == [Segment(1, 3), Segment(4, 5)]
+    assert takeover_segments(np.array([[T], [T], [F]])) == [Segment(0, 2)]
+
+
+def test_pair_seed_depends_only_on_seed_episode_frame():
+    assert pair_seed(0, 3, 7) == pair_seed(0, 3, 7)
+    seeds = {pair_seed(0, e, f) for e in range(20) for f in range(50)}
+    assert len(seeds) == 1000
+    assert pair_seed(1, 3, 7) != pair_seed(0, 3, 7)
+    assert all(0 <= s < 2**52 for s in seeds)  # exact in LeRobot's float64 stats
+
+
+def test_histogram_marks_k():
+    text = format_histogram([1, 5, 9, 10, 12, 40], k=10)
+    assert "(<K: no window)" in text and "(≥K: has windows)" in text
+    lines = text.splitlines()
+    assert sum(int(line.split()[-1]) for line in lines) == 6
