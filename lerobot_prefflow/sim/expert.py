@@ -40,6 +40,7 @@ class ExpertParams:
     speed_scale_range: tuple[float, float] = (0.7, 1.3)
     jam_window: int = 8  # control steps without depth progress while pushing = jammed
     max_recoveries: int = 20
+    dwell_steps: int = 0  # steps to hold still once aligned at hover before descending (a correcting human re-checks)
 
 
 class ScriptedExpert:
@@ -57,6 +58,7 @@ class ScriptedExpert:
         self._depth_hist: list[float] = []
         self._speed = 1.0
         self._ou = 0.0
+        self._dwell = 0
 
     # -------------------------------------------------------------- control
     def reset(self, state: dict, seed: int | None = None) -> None:
@@ -145,8 +147,11 @@ class ScriptedExpert:
             self._move(goal, p.v_descend, p.w_yaw)
             speed = float(np.linalg.norm(state["tip_vel"]))
             if mis < 0.3 * spec.clearance and speed < 0.01:
-                self.phase = "descend"
-                self._new_segment()
+                self._dwell += 1
+                if self._dwell > p.dwell_steps:
+                    self.phase = "descend"
+                    self._dwell = 0
+                    self._new_segment()
         if self.phase == "descend":
             fine = True
             goal = np.array([ex_, ey_, PRE_INSERT - 0.0005, yaw_goal])

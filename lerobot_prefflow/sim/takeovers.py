@@ -55,13 +55,13 @@ class GateConfig:
     reaction_delay: int = 6
     min_segment: int = 15
     max_segment: int = 150
-    handback_depth: float = 0.002
+    handback_depth: float = 0.003
     cooldown: int = 5
     max_takeovers: int = 6
 
 
 # A correcting human is more careful than a demonstrating one: slower moves, same precision.
-CORRECTION_EXPERT_PARAMS = ExpertParams(v_free=0.05, v_descend=0.02, v_insert=0.015, w_yaw=0.6)
+CORRECTION_EXPERT_PARAMS = ExpertParams(v_free=0.05, v_descend=0.02, v_insert=0.015, w_yaw=0.6, dwell_steps=10)
 
 
 class TakeoverGate:
