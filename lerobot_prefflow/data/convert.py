@@ -130,6 +130,7 @@ class PairsConfig:
     resume: bool = False
     # Replace an existing output (and discard an interrupted conversion's work folder).
     overwrite: bool = False
+    # Show tqdm progress bars (with ETA) while sampling robot chunks and writing the dataset.
     progress: bool = True
 
 
