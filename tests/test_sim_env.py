@@ -251,3 +251,24 @@ def test_configuration_module_imports_without_mujoco():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip().endswith("ok")
+
+
+def test_vector_env_reports_success_in_final_info_like_lerobot_eval_reads_it():
+    from lerobot_prefflow.sim.configuration import PrefFlowInsertionEnvConfig
+
+    cfg = PrefFlowInsertionEnvConfig(task="usb", obs_type="agent_pos")
+    vec = cfg.create_envs(n_envs=1)["prefflow_insertion"][0]
+    try:
+        vec.reset(seed=[seeds.EVAL_SEED_BASE])
+        base = vec.envs[0].unwrapped
+        expert = ScriptedExpert(base.spec_task, seed=0)
+        expert.reset(base.privileged_state())
+        for _ in range(200):
+            _, reward, term, trunc, info = vec.step(expert.act(base.privileged_state())[None])
+            if term[0] or trunc[0]:
+                break
+        assert term[0] and not trunc[0] and reward[0] == 1.0
+        # gymnasium >= 1.0 with AutoresetMode.SAME_STEP: lerobot-eval reads info["final_info"]["is_success"]
+        assert bool(info["final_info"]["is_success"][0]) is True
+    finally:
+        vec.close()
