@@ -12,7 +12,8 @@ few index keys to the policy, so everything the loss needs lives under `observat
 | action                            | float32 | A      | the recorded action at the window start (a^H[0] / a^E[0])     |
 | observation.prefflow.human_chunk  | float32 | K,A    | pairs: the K human actions; anchors: the K expert actions     |
 | observation.prefflow.robot_chunk  | float32 | K,A    | pairs: first K steps of one base sample at s_i; anchors: 0    |
-| observation.prefflow.role         | float32 | 1      | 1 = pair, 2 = anchor                                          |
+| observation.prefflow.role         | float32 | 1      | 1 = pair, 2 = anchor, 3 = outcome sample (QGF critic)         |
+| observation.prefflow.outcome      | float32 | 1      | outcome samples only: 1 = from a success, 0 = from a failure  |
 | prefflow.seed                     | int64   | 1      | the noise seed of the robot chunk (pairs), to reproduce it    |
 | prefflow.source_episode           | int64   | 1      | episode index in the source dataset                           |
 | prefflow.source_frame             | int64   | 1      | frame index of the window start in the source episode         |
@@ -27,12 +28,14 @@ from __future__ import annotations
 HUMAN_CHUNK = "observation.prefflow.human_chunk"
 ROBOT_CHUNK = "observation.prefflow.robot_chunk"
 ROLE = "observation.prefflow.role"
+OUTCOME = "observation.prefflow.outcome"
 SEED = "prefflow.seed"
 SOURCE_EPISODE = "prefflow.source_episode"
 SOURCE_FRAME = "prefflow.source_frame"
 
 ROLE_PAIR = 1.0
 ROLE_ANCHOR = 2.0
+ROLE_OUTCOME = 3.0  # the QGF baseline's critic: a trajectory-outcome label instead of a preference
 
 CHUNK_KEYS = (HUMAN_CHUNK, ROBOT_CHUNK)
 REQUIRED_KEYS = (HUMAN_CHUNK, ROBOT_CHUNK, ROLE)

@@ -11,6 +11,7 @@ from lerobot.configs import NormalizationMode, PreTrainedConfig
 from lerobot.optim import AdamWConfig, CosineDecayWithWarmupSchedulerConfig
 
 InferenceMode = Literal["guided", "rerank", "base"]
+Objective = Literal["preference", "outcome"]
 FeatureSource = Literal["prefix_embeddings", "prefix_hidden_states"]
 
 
@@ -37,6 +38,9 @@ class PrefflowConfig(PreTrainedConfig):
     temporal_self_attention: bool = False
 
     # --- Objective (all in the base's normalised action coordinates) -----------------------------------------
+    # "preference": PreferenceFlow. "outcome": the QGF baseline's critic, the same network fitted by binary
+    # cross-entropy to trajectory outcomes (rows with role 3), then used with the same guided update.
+    objective: Objective = "preference"
     temperature: float = 1.0  # τ of the Bradley-Terry likelihood
     grad_cap: float = 1.0  # g_max
     lambda_cap: float = 1.0
@@ -101,6 +105,8 @@ class PrefflowConfig(PreTrainedConfig):
             raise ValueError(
                 f"prefflow: `inference_mode` must be 'guided', 'rerank' or 'base', got {self.inference_mode!r}."
             )
+        if self.objective not in ("preference", "outcome"):
+            raise ValueError(f"prefflow: `objective` must be 'preference' or 'outcome', got {self.objective!r}.")
         if self.feature_source not in ("prefix_embeddings", "prefix_hidden_states"):
             raise ValueError(
                 "prefflow: `feature_source` must be 'prefix_embeddings' or 'prefix_hidden_states', got "

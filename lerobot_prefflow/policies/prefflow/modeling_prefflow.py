@@ -22,7 +22,16 @@ from lerobot.utils.constants import ACTION
 
 from ...backbone import PI05Backbone
 from ...base import BASE_WEIGHTS, BaseResolutionError, fingerprint_weights, load_frozen_base, resolve_base
-from ...data.schema import HUMAN_CHUNK, ROBOT_CHUNK, ROLE, ROLE_ANCHOR, ROLE_PAIR, check_pairs_features
+from ...data.schema import (
+    HUMAN_CHUNK,
+    OUTCOME,
+    ROBOT_CHUNK,
+    ROLE,
+    ROLE_ANCHOR,
+    ROLE_OUTCOME,
+    ROLE_PAIR,
+    check_pairs_features,
+)
 from ...hub import PrefflowHubMixin
 from ...guidance import GuidanceStats, rerank_chunks, sample_guided_chunk
 from ...losses import (
@@ -149,6 +158,8 @@ class PrefflowPolicy(PrefflowHubMixin, PreTrainedPolicy):
         with torch.no_grad():
             encoded = self.backbone.encode(batch)
         context = self.scorer.project_context(encoded.tokens)
+        if cfg.objective == "outcome":
+            return self._outcome_loss(batch, context, encoded.mask)
         role = batch[ROLE].reshape(-1)
         pairs, anchors = role == ROLE_PAIR, role == ROLE_ANCHOR
         human = batch[HUMAN_CHUNK][:, :k].float()
@@ -192,6 +203,20 @@ class PrefflowPolicy(PrefflowHubMixin, PreTrainedPolicy):
         logs.update(loss=loss.item(), loss_pref=pref_loss.item(), loss_cap=cap_loss.item(),
                     loss_zero=zero_loss.item())
         return loss, logs
+
+    def _outcome_loss(self, batch: dict[str, Tensor], context: Tensor, mask: Tensor) -> tuple[Tensor, dict]:
+        """QGF baseline: F(s, a) as the logit of success, fitted to binary trajectory outcomes."""
+        rows = batch[ROLE].reshape(-1) == ROLE_OUTCOME
+        if OUTCOME not in batch or not rows.any():
+            raise KeyError("prefflow objective=outcome needs rows with role 3 and an `observation.prefflow.outcome` "
+                           "label (the QGF critic dataset of prefflow-bench).")
+        labels = batch[OUTCOME].reshape(-1)[rows].float()
+        actions = batch[HUMAN_CHUNK][rows][:, : self.config.scored_steps].float()
+        logits = self.scorer(context[rows], mask[rows], actions)
+        loss = torch.nn.functional.binary_cross_entropy_with_logits(logits, labels)
+        with torch.no_grad():
+            accuracy = ((logits > 0).float() == labels).float().mean().item()
+        return loss, {"loss": loss.item(), "outcome_accuracy": accuracy, "n_outcome": float(rows.sum())}
 
     # ----------------------------------------------------------------------------------------------------------
     @torch.no_grad()

@@ -1,0 +1,1 @@
+"""The simulated reproduction of the paper's experiments (`prefflow-bench`)."""

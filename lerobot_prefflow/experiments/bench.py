@@ -1,0 +1,255 @@
+"""`prefflow-bench`: run the simulated reproduction of the paper end to end (or one stage), resumably.
+
+    prefflow-bench --preset=quick                 # minutes: every stage and table at toy sizes
+    prefflow-bench --preset=paper                 # the paper's protocol on the four simulated tasks
+    prefflow-bench --preset=paper --tasks=usb --stage=base   # one stage alone (its inputs are built if missing)
+
+Every stage caches its output under `--workdir` and is skipped when its inputs are unchanged; rerunning after an
+interruption resumes where it stopped.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import shlex
+import statistics
+import sys
+import time
+from pathlib import Path
+
+from .pipeline import SCORER_VARIANTS, Benchmark, episodes_for_data_size
+from .presets import PRESETS, Preset
+from .report import machine_description, write_report
+
+STAGES = ("demos", "base", "takeovers", "pairs", "scorers", "baselines", "evaluations", "report")
+logger = logging.getLogger("prefflow-bench")
+
+
+def choose_lambda(bench: Benchmark, task: str, model, label: str, grid: list[float], extra: dict | None = None):
+    """Best validation success over `grid` (ties → the smaller λ, the more conservative choice)."""
+    p = bench.preset
+    scores = []
+    for lam in grid:
+        res = bench.evaluate(task, model, f"{label}_val", "validation", p.val_episodes,
+                             {"guidance_weight": lam, **(extra or {})})
+        scores.append((res.info["success_rate"], -lam, lam))
+    best = max(scores)
+    return best[2], {lam: s for s, _, lam in scores}
+
+
+def run_task(bench: Benchmark, task: str, until: str) -> dict:
+    p = bench.preset
+    seed = p.training_seeds[0]
+    out: dict = {"methods": {}, "grad_norms": {}, "data": {}}
+    demos = bench.demos(task)
+    if until == "demos":
+        return out
+    base = bench.base(task, demos)
+    if until == "base":
+        return out
+    takeovers = bench.takeovers(task, base)
+    out["data"] = {"demos": demos.info.get("episodes"), "takeover_episodes": takeovers.info.get("episodes"),
+                   "takeover_seconds": takeovers.info.get("takeover_seconds_per_episode"),
+                   "base_success_with_takeovers": 100 * takeovers.info.get("success_rate", 0.0)}
+    if until == "takeovers":
+        return out
+    pairs = bench.pairs(task, base, takeovers, demos)
+    out["data"].update(pairs=pairs.info.get("pairs"), anchors=pairs.info.get("anchors"))
+    if until == "pairs":
+        return out
+    scorers = {v: bench.scorer(task, base, pairs, v, seed) for v in SCORER_VARIANTS}
+    subsets = {}
+    for n in p.data_sizes:
+        if 0 < n < p.takeover_episodes:
+            subsets[n] = bench.scorer(task, base, pairs, "full", seed,
+                                      episodes=episodes_for_data_size(pairs.path / "dataset", n), label=f"data{n}")
+    if until == "scorers":
+        return out
+    bc = bench.intervention_bc(task, base, takeovers, demos, seed)
+    qgf = bench.qgf(task, base, demos, seed)
+    if until == "baselines":
+        return out
+
+    # Evaluations: λ chosen on validation seeds, numbers reported on evaluation seeds.
+    grid = list(p.guidance_grid)
+    n = p.eval_episodes
+    m = out["methods"]
+
+    def report(key: str, model, overrides: dict | None = None, label: str | None = None) -> dict:
+        res = bench.evaluate(task, model, label or key, "evaluation", n, overrides)
+        m[key] = res.info
+        grad = json.loads((res.path / "result.json").read_text()).get("grad_norm_per_flow_step")
+        if grad:
+            out["grad_norms"].setdefault(key, grad)
+        return res.info
+
+    report("frozen", base)
+    report("interv_bc", bc)
+    lam_qgf, _ = choose_lambda(bench, task, qgf, "qgf", grid)
+    report("qgf", qgf, {"guidance_weight": lam_qgf})
+    lam, sweep = choose_lambda(bench, task, scorers["full"], "prefflow", grid)
+    out["chosen_lambda"] = lam
+    out["validation_sweep"] = sweep
+    report("prefflow", scorers["full"], {"guidance_weight": lam})
+    for variant in ("no_cap", "no_zero", "pref_only"):
+        report(f"{variant}@fixed", scorers[variant], {"guidance_weight": lam}, label=f"{variant}_fixed")
+        lam_v, _ = choose_lambda(bench, task, scorers[variant], variant, [g for g in grid if g <= lam])
+        report(f"{variant}@adjusted", scorers[variant], {"guidance_weight": lam_v}, label=f"{variant}_adjusted")
+    for variant in ("temporal_sa", "random_labels", "prefix_embeddings"):
+        report(variant, scorers[variant], {"guidance_weight": lam})
+    report("rerank5", scorers["full"], {"inference_mode": "rerank", "rerank_candidates": 5})
+    curve = {}
+    for size in p.data_sizes:
+        if size == 0:
+            curve[size] = m["frozen"]
+        elif size >= p.takeover_episodes:
+            curve[size] = m["prefflow"]
+        else:
+            curve[size] = report(f"data{size}", subsets[size], {"guidance_weight": lam})
+    out["data_curve"] = curve
+    out["latency"] = measure_latency(bench, task, scorers["full"], lam)
+    out["videos"] = record_videos(bench, task, base, scorers["full"], lam)
+    return out
+
+
+def measure_latency(bench: Benchmark, task: str, scorer, lam: float) -> dict:
+    """Chunk latency of base / guided / rerank modes on one real observation, measured in this run."""
+    import numpy as np
+    import torch
+
+    from lerobot.envs import preprocess_observation
+
+    from lerobot_prefflow.sim.recording import make_env
+    from lerobot_prefflow.sim.takeovers import LeRobotPolicyAdapter, env_config_for
+
+    p = bench.preset
+    env = make_env(task, "deploy", p.image_size, p.episode_length)
+    try:
+        obs, _ = env.reset(seed=0)
+        adapter = LeRobotPolicyAdapter(scorer.path / "model", env_config_for(task, "deploy", p.image_size,
+                                                                             p.episode_length))
+        batch = preprocess_observation({"agent_pos": obs["agent_pos"][None],
+                                        "pixels": {k: v[None] for k, v in obs["pixels"].items()}})
+        batch["task"] = [env.unwrapped.task_description]
+        batch = adapter.preprocessor(adapter.env_preprocessor(batch))
+    finally:
+        env.close()
+    policy = adapter.policy
+    timings = {}
+    for mode in ("base", "guided", "rerank"):
+        policy.config.inference_mode = mode
+        policy.config.guidance_weight = lam
+        samples = []
+        for i in range(p.latency_repeats + 3):
+            start = time.perf_counter()
+            with torch.inference_mode():
+                policy.predict_action_chunk(batch)
+            if i >= 3:  # warm-up
+                samples.append(1000 * (time.perf_counter() - start))
+        timings[mode] = {"median_ms": statistics.median(samples), "p10_ms": float(np.percentile(samples, 10)),
+                         "p90_ms": float(np.percentile(samples, 90)), "repeats": len(samples)}
+    timings["guided_over_base"] = timings["guided"]["median_ms"] / timings["base"]["median_ms"]
+    timings["rerank_over_base"] = timings["rerank"]["median_ms"] / timings["base"]["median_ms"]
+    return timings
+
+
+def record_videos(bench: Benchmark, task: str, base, scorer, lam: float) -> list[str]:
+    """Frozen and guided rollouts of the same evaluation seed, saved as mp4."""
+    from lerobot_prefflow.sim.recording import make_env, save_video, tile
+    from lerobot_prefflow.sim.seeds import episode_seeds
+    from lerobot_prefflow.sim.takeovers import GateConfig, LeRobotPolicyAdapter, env_config_for, run_takeover_episode
+
+    p = bench.preset
+    out_dir = bench.workdir / "videos"
+    paths = []
+    for seed in episode_seeds("evaluation", p.videos):
+        for label, model, overrides in (("frozen", base, {}), ("prefflow", scorer, {"guidance_weight": lam})):
+            path = out_dir / f"{task}_seed{seed}_{label}.mp4"
+            if not path.exists():
+                env = make_env(task, "deploy", p.image_size, p.episode_length)
+                try:
+                    adapter = LeRobotPolicyAdapter(model.path / "model",
+                                                   env_config_for(task, "deploy", p.image_size, p.episode_length))
+                    for k, v in overrides.items():
+                        setattr(adapter.policy.config, k, v)
+                    frames = []
+                    run_takeover_episode(env, adapter, seed, GateConfig(max_takeovers=0),
+                                         on_frame=lambda o, a, h: frames.append(tile(o["pixels"])))
+                    save_video(frames, path)
+                finally:
+                    env.close()
+            paths.append(str(path))
+    return paths
+
+
+def aggregate(preset: Preset, per_task: dict[str, dict]) -> dict:
+    tasks = list(per_task)
+    methods: dict = {}
+    for task, res in per_task.items():
+        for key, value in res.get("methods", {}).items():
+            methods.setdefault(key, {})[task] = value
+    sizes = list(preset.data_sizes)
+    curve = []
+    for size in sizes:
+        rates = [per_task[t].get("data_curve", {}).get(size) for t in tasks]
+        curve.append(100 * sum(r["success_rate"] for r in rates) / len(rates) if all(rates) else None)
+    grad = {}
+    for task, res in per_task.items():
+        for key, norms in res.get("grad_norms", {}).items():
+            if key in ("prefflow", "no_cap@fixed", "no_zero@fixed", "pref_only@fixed"):
+                grad.setdefault(key, {})[task] = norms
+    first = per_task[tasks[0]]
+    return {
+        "preset": preset.to_dict(), "tasks": tasks, "machine": machine_description(), "methods": methods,
+        "chosen_lambda": {t: per_task[t].get("chosen_lambda") for t in tasks},
+        "validation_sweeps": {t: per_task[t].get("validation_sweep") for t in tasks},
+        "data_curve": {"sizes": sizes, "mean_success": curve}, "grad_norms": grad,
+        "latency": first.get("latency", {}), "latency_task": tasks[0],
+        "videos": [v for t in tasks for v in per_task[t].get("videos", [])],
+        "data": {t: per_task[t].get("data", {}) for t in tasks},
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="prefflow-bench", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--preset", choices=sorted(PRESETS), default="quick", help="experiment size (default: quick)")
+    parser.add_argument("--workdir", type=Path, default=None,
+                        help="where every stage caches its output (default: outputs/bench/<preset>)")
+    parser.add_argument("--tasks", default=None, help="comma-separated subset of the preset's tasks")
+    parser.add_argument("--stage", choices=STAGES, default="report",
+                        help="run the pipeline up to and including this stage (default: everything)")
+    parser.add_argument("--force", default="", help="comma-separated stage names to rebuild even if cached")
+    parser.add_argument("--docs", type=Path, default=None,
+                        help="where results.md, results.json and figures go (default: docs/ for paper, "
+                             "<workdir>/docs for quick)")
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
+
+    preset = PRESETS[args.preset]
+    if args.tasks:
+        unknown = set(args.tasks.split(",")) - set(preset.tasks)
+        if unknown:
+            parser.error(f"--tasks {sorted(unknown)} not in preset {preset.name}: choose from {list(preset.tasks)}")
+        preset = Preset(**{**preset.to_dict(), "tasks": tuple(args.tasks.split(","))})
+    workdir = args.workdir or Path("outputs") / "bench" / preset.name
+    bench = Benchmark(preset, workdir, force=tuple(s for s in args.force.split(",") if s))
+    per_task = {}
+    for task in preset.tasks:
+        logger.info("=== task %s ===", task)
+        per_task[task] = run_task(bench, task, "evaluations" if args.stage == "report" else args.stage)
+    if args.stage not in ("evaluations", "report"):
+        logger.info("stopped after stage %s; outputs in %s", args.stage, workdir)
+        return 0
+    results = aggregate(preset, per_task)
+    docs = args.docs or (Path("docs") if preset.name == "paper" else workdir / "docs")
+    command = "prefflow-bench " + " ".join(shlex.quote(a) for a in (argv if argv is not None else sys.argv[1:]))
+    write_report(results, docs / "results.md", docs / "results.json", docs / "figures", command)
+    print(f"results: {docs / 'results.md'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

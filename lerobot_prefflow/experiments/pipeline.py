@@ -1,0 +1,329 @@
+"""`prefflow-bench`: the paper's experiments, reproduced on the simulated insertion tasks.
+
+Stages per task, each cached on disk and resumable (see `stages.py`):
+
+    demos → base (pi05_small, lerobot-train) → takeovers (frozen base + scripted human) → pairs (prefflow-pairs)
+          → scorers (lerobot-train --policy.type=prefflow, one per variant) → baselines (Intervention BC, QGF)
+          → evaluations (validation sweep of λ, then the reported trials) → report (docs/results.md + JSON + plots)
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from .presets import Preset
+from .stages import StageResult, run_stage
+
+logger = logging.getLogger(__name__)
+BIN = Path(sys.executable).parent
+REPO_CONFIGS = Path(__file__).resolve().parents[2] / "configs"
+
+# Scorer variants: (name, lerobot-train --policy.* overrides). "full" is PreferenceFlow.
+SCORER_VARIANTS: dict[str, dict] = {
+    "full": {},
+    "no_cap": {"lambda_cap": 0.0},
+    "no_zero": {"lambda_zero": 0.0},
+    "pref_only": {"lambda_cap": 0.0, "lambda_zero": 0.0},
+    "temporal_sa": {"temporal_self_attention": True},
+    "random_labels": {"label_flip_fraction": 0.5},
+    "prefix_embeddings": {"feature_source": "prefix_embeddings"},
+}
+
+
+def _env() -> dict:
+    return dict(os.environ, HF_HUB_OFFLINE=os.environ.get("HF_HUB_OFFLINE", "1"), WANDB_MODE="disabled",
+                MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"), LP_NUM_THREADS=os.environ.get("LP_NUM_THREADS", "0"))
+
+
+def _run(cmd: list[str], log_file: Path) -> None:
+    """Run a console script, its output in `log_file`; on failure show the end of the log."""
+    log_file.parent.mkdir(parents=True, exist_ok=True)
+    with open(log_file, "w") as log:
+        proc = subprocess.run(cmd, stdout=log, stderr=subprocess.STDOUT, env=_env(), cwd=log_file.parent)
+    if proc.returncode != 0:
+        tail = log_file.read_text()[-4000:]
+        raise RuntimeError(f"`{' '.join(cmd[:3])} …` failed (exit {proc.returncode}); see {log_file}:\n{tail}")
+
+
+def lerobot_train(out: Path, dataset_root: Path, steps: int, batch: int, policy_args: list[str], seed: int,
+                  log_name: str) -> Path:
+    """lerobot-train into `out/train`; returns the final `pretrained_model` folder."""
+    cmd = [str(BIN / "lerobot-train"), *policy_args, f"--dataset.repo_id=local/{dataset_root.name}",
+           f"--dataset.root={dataset_root}", f"--output_dir={out / 'train'}", f"--steps={steps}",
+           f"--save_freq={steps}", f"--batch_size={batch}", f"--seed={seed}", "--policy.device=cpu",
+           "--policy.push_to_hub=false", "--wandb.enable=false", "--num_workers=1", f"--log_freq={max(1, steps // 20)}"]
+    _run(cmd, out / f"{log_name}.log")
+    return out / "train" / "checkpoints" / "last" / "pretrained_model"
+
+
+@dataclass
+class TaskArtifacts:
+    demos: StageResult
+    base: StageResult
+    takeovers: StageResult
+    pairs: StageResult
+
+
+class Benchmark:
+    """Runs one preset in `workdir`; every stage can also be run alone through `run_stages`."""
+
+    def __init__(self, preset: Preset, workdir: Path, force: tuple[str, ...] = ()):
+        self.preset = preset
+        self.workdir = Path(workdir)
+        self.force = set(force)
+
+    def _stage(self, name: str, path: Path, inputs: dict, build) -> StageResult:
+        return run_stage(name, path, inputs, build, force=name.split(":")[0] in self.force)
+
+    def _task_dir(self, task: str) -> Path:
+        return self.workdir / task
+
+    # 1. ---------------------------------------------------------------------------------------------------
+    def demos(self, task: str) -> StageResult:
+        from lerobot_prefflow.sim.recording import record_demos
+
+        p = self.preset
+        inputs = {"task": task, "demos": p.demos, "image_size": p.image_size, "episode_length": p.episode_length}
+
+        def build(tmp: Path) -> dict:
+            summary = record_demos(task, p.demos, tmp / "dataset", repo_id=f"local/demos_{task}",
+                                   image_size=p.image_size, episode_length=p.episode_length, progress=False)
+            return {k: v for k, v in summary.items() if k in ("episodes", "mean_length", "failed_seeds")}
+
+        return self._stage(f"demos:{task}", self._task_dir(task) / "demos", inputs, build)
+
+    # 2. ---------------------------------------------------------------------------------------------------
+    def base(self, task: str, demos: StageResult) -> StageResult:
+        p = self.preset
+        inputs = {"demos": demos.key, "steps": p.base_steps, "batch": p.base_batch, "seed": p.training_seeds[0]}
+
+        def build(tmp: Path) -> dict:
+            ckpt = lerobot_train(tmp, demos.path / "dataset", p.base_steps, p.base_batch,
+                                 [f"--config_path={REPO_CONFIGS / 'sim' / 'base_pi05_small.json'}"],
+                                 p.training_seeds[0], "train_base")
+            (tmp / "model").symlink_to(ckpt.relative_to(tmp))
+            return {"checkpoint": str(ckpt.relative_to(tmp))}
+
+        return self._stage(f"base:{task}", self._task_dir(task) / "base", inputs, build)
+
+    # 3. ---------------------------------------------------------------------------------------------------
+    def takeovers(self, task: str, base: StageResult, n_episodes: int | None = None, name: str = "takeovers",
+                  max_takeovers: int | None = None, seed_offset: int = 0) -> StageResult:
+        from lerobot_prefflow.sim.recording import make_env
+        from lerobot_prefflow.sim.takeovers import GateConfig, LeRobotPolicyAdapter, env_config_for, record_takeovers
+
+        p = self.preset
+        n = n_episodes or p.takeover_episodes
+        inputs = {"base": base.key, "episodes": n, "max_takeovers": max_takeovers, "seed_offset": seed_offset,
+                  "image_size": p.image_size, "episode_length": p.episode_length}
+
+        def build(tmp: Path) -> dict:
+            env = make_env(task, "deploy", p.image_size, p.episode_length)
+            try:
+                policy = LeRobotPolicyAdapter(base.path / "model", env_config_for(task, "deploy", p.image_size,
+                                                                                   p.episode_length))
+                gate = GateConfig(max_takeovers=max_takeovers) if max_takeovers is not None else None
+                summary = record_takeovers(policy, task, n, tmp / "dataset", repo_id=f"local/{name}_{task}",
+                                           image_size=p.image_size, episode_length=p.episode_length,
+                                           gate_cfg=gate, seed_offset=seed_offset, progress=False, env=env)
+            finally:
+                env.close()
+            return {k: v for k, v in summary.items() if k != "per_episode"}
+
+        return self._stage(f"{name}:{task}", self._task_dir(task) / name, inputs, build)
+
+    # 4. ---------------------------------------------------------------------------------------------------
+    def pairs(self, task: str, base: StageResult, takeovers: StageResult, demos: StageResult) -> StageResult:
+        inputs = {"base": base.key, "takeovers": takeovers.key, "demos": demos.key, "k": 10}
+
+        def build(tmp: Path) -> dict:
+            out = tmp / "dataset"
+            _run([str(BIN / "prefflow-pairs"), f"--takeovers.repo_id=local/takeovers_{task}",
+                  f"--takeovers.root={takeovers.path / 'dataset'}", f"--demos.repo_id=local/demos_{task}",
+                  f"--demos.root={demos.path / 'dataset'}", f"--policy.path={base.path / 'model'}",
+                  f"--output.repo_id=local/pairs_{task}", f"--output.root={out}"], tmp / "pairs.log")
+            return _pairs_counts(out)
+
+        return self._stage(f"pairs:{task}", self._task_dir(task) / "pairs", inputs, build)
+
+    # 5. ---------------------------------------------------------------------------------------------------
+    def scorer(self, task: str, base: StageResult, pairs: StageResult, variant: str, seed: int,
+               episodes: list[int] | None = None, label: str | None = None) -> StageResult:
+        p = self.preset
+        overrides = SCORER_VARIANTS[variant]
+        label = label or variant
+        inputs = {"base": base.key, "pairs": pairs.key, "variant": overrides, "steps": p.scorer_steps,
+                  "batch": p.scorer_batch, "seed": seed, "episodes": episodes}
+
+        def build(tmp: Path) -> dict:
+            args = [f"--config_path={REPO_CONFIGS / 'sim' / 'scorer_prefflow.json'}",
+                    f"--policy.base_path={(base.path / 'model').resolve()}"]
+            args += [f"--policy.{k}={str(v).lower() if isinstance(v, bool) else v}" for k, v in overrides.items()]
+            if episodes is not None:
+                args.append(f"--dataset.episodes=[{','.join(map(str, episodes))}]")
+            ckpt = lerobot_train(tmp, pairs.path / "dataset", p.scorer_steps, p.scorer_batch, args, seed, "train")
+            (tmp / "model").symlink_to(ckpt.relative_to(tmp))
+            return {"checkpoint": str(ckpt.relative_to(tmp)), "final_metrics": _last_metrics(tmp / "train.log")}
+
+        return self._stage(f"scorer:{task}:{label}:s{seed}", self._task_dir(task) / "scorers" / f"{label}_s{seed}",
+                           inputs, build)
+
+    # 6. ---------------------------------------------------------------------------------------------------
+    def intervention_bc(self, task: str, base: StageResult, takeovers: StageResult, demos: StageResult,
+                        seed: int) -> StageResult:
+        from .datasets import intervention_bc_dataset
+
+        p = self.preset
+        inputs = {"base": base.key, "takeovers": takeovers.key, "steps": p.bc_steps, "seed": seed}
+
+        def build(tmp: Path) -> dict:
+            info = intervention_bc_dataset(takeovers.path / "dataset", tmp / "dataset",
+                                           stats_from=demos.path / "dataset")
+            ckpt = lerobot_train(tmp, tmp / "dataset", p.bc_steps, p.base_batch,
+                                 [f"--policy.path={(base.path / 'model').resolve()}"], seed, "train_bc")
+            (tmp / "model").symlink_to(ckpt.relative_to(tmp))
+            return info
+
+        return self._stage(f"bc:{task}:s{seed}", self._task_dir(task) / "baselines" / f"interv_bc_s{seed}", inputs,
+                           build)
+
+    def qgf(self, task: str, base: StageResult, demos: StageResult, seed: int) -> StageResult:
+        from .datasets import outcome_dataset
+
+        p = self.preset
+        rollouts = self.takeovers(task, base, n_episodes=max(p.failed_rollouts * 2, 4), name="rollouts",
+                                  max_takeovers=0, seed_offset=50_000)
+        inputs = {"base": base.key, "demos": demos.key, "rollouts": rollouts.key, "steps": p.scorer_steps,
+                  "seed": seed}
+
+        def build(tmp: Path) -> dict:
+            per_episode = json.loads((rollouts.path / "dataset" / "meta" / "prefflow_takeovers.json").read_text())
+            failed = [i for i, ep in enumerate(per_episode["per_episode"]) if not ep["success"]][: p.failed_rollouts]
+            sources = [(demos.path / "dataset", 1.0, None)]
+            if failed:
+                sources.append((rollouts.path / "dataset", 0.0, failed))
+            info = outcome_dataset(sources, tmp / "dataset", num_steps=10)
+            args = [f"--config_path={REPO_CONFIGS / 'sim' / 'scorer_prefflow.json'}",
+                    f"--policy.base_path={(base.path / 'model').resolve()}", "--policy.objective=outcome"]
+            ckpt = lerobot_train(tmp, tmp / "dataset", p.scorer_steps, p.scorer_batch, args, seed, "train_qgf")
+            (tmp / "model").symlink_to(ckpt.relative_to(tmp))
+            return {**info, "failed_rollouts_used": len(failed)}
+
+        return self._stage(f"qgf:{task}:s{seed}", self._task_dir(task) / "baselines" / f"qgf_s{seed}", inputs,
+                           build)
+
+    # 7. ---------------------------------------------------------------------------------------------------
+    def evaluate(self, task: str, model: StageResult, label: str, purpose: str, n_episodes: int,
+                 overrides: dict | None = None) -> StageResult:
+        """Success on `n_episodes` seeds of `purpose` (validation or evaluation) with config `overrides`."""
+        from lerobot_prefflow.sim.recording import make_env
+        from lerobot_prefflow.sim.takeovers import LeRobotPolicyAdapter, env_config_for, evaluate
+
+        p = self.preset
+        overrides = overrides or {}
+        inputs = {"model": model.key, "purpose": purpose, "episodes": n_episodes, "overrides": overrides,
+                  "episode_length": p.episode_length}
+        tag = "_".join(f"{k}{v}" for k, v in sorted(overrides.items())) or "default"
+
+        def build(tmp: Path) -> dict:
+            env = make_env(task, "deploy", p.image_size, p.episode_length)
+            try:
+                adapter = LeRobotPolicyAdapter(model.path / "model", env_config_for(task, "deploy", p.image_size,
+                                                                                     p.episode_length))
+                for k, v in overrides.items():
+                    setattr(adapter.policy.config, k, v)
+                grad_norms = _GradNormRecorder(adapter.policy)
+                start = time.time()
+                result = evaluate(adapter, task, n_episodes, split="deploy", purpose=purpose, env=env)
+                result["wall_s"] = round(time.time() - start, 1)
+                result["grad_norm_per_flow_step"] = grad_norms.mean_per_step()
+            finally:
+                env.close()
+            (tmp / "result.json").write_text(json.dumps(result, indent=2))
+            return {"success_rate": result["success_rate"], "successes": int(sum(result["successes"])),
+                    "episodes": n_episodes}
+
+        return self._stage(f"eval:{task}:{label}:{purpose}", self._task_dir(task) / "evals" / f"{label}_{purpose}_{tag}",
+                           inputs, build)
+
+
+class _GradNormRecorder:
+    """Collects ‖∇F‖ per flow step from a prefflow policy's guidance stats after every chunk."""
+
+    def __init__(self, policy):
+        self.per_step: list[list[float]] = []
+        if getattr(policy, "name", None) != "prefflow":
+            return
+        original = policy.predict_action_chunk
+
+        def wrapped(*args, **kwargs):
+            out = original(*args, **kwargs)
+            stats = getattr(policy, "last_guidance_stats", None)
+            if stats is not None and stats.grad_norms:
+                self.per_step.append([float(g.nanmean()) for g in stats.grad_norms])
+            return out
+
+        policy.predict_action_chunk = wrapped
+
+    def mean_per_step(self) -> list[float] | None:
+        if not self.per_step:
+            return None
+        steps = len(self.per_step[0])
+        return [sum(c[i] for c in self.per_step) / len(self.per_step) for i in range(steps)]
+
+
+def _pairs_counts(root: Path) -> dict:
+    from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
+
+    import numpy as np
+    import pandas as pd
+
+    meta = LeRobotDatasetMetadata(f"local/{root.name}", root=root)
+    roles = np.concatenate([pd.read_parquet(f, columns=["observation.prefflow.role"])["observation.prefflow.role"]
+                            .map(lambda v: float(np.asarray(v).reshape(-1)[0])).to_numpy()
+                            for f in sorted((root / "data").rglob("*.parquet"))])
+    return {"pairs": int((roles == 1.0).sum()), "anchors": int((roles == 2.0).sum()),
+            "episodes": meta.total_episodes, "frames": meta.total_frames}
+
+
+def pair_episode_table(root: Path) -> dict[int, tuple[float, int]]:
+    """Output episode → (role, source episode) of a pairs dataset (role 1 = pairs, 2 = anchors)."""
+    import numpy as np
+    import pandas as pd
+
+    table: dict[int, tuple[float, int]] = {}
+    cols = ["episode_index", "observation.prefflow.role", "prefflow.source_episode"]
+    for f in sorted((Path(root) / "data").rglob("*.parquet")):
+        df = pd.read_parquet(f, columns=cols)
+        for ep, role, src in zip(*(df[c] for c in cols), strict=True):
+            table.setdefault(int(ep), (float(np.asarray(role).reshape(-1)[0]), int(np.asarray(src).reshape(-1)[0])))
+    return table
+
+
+def episodes_for_data_size(root: Path, n_takeover_episodes: int) -> list[int]:
+    """Pairs-dataset episodes made from the first n takeover episodes, plus every anchor episode."""
+    return sorted(ep for ep, (role, src) in pair_episode_table(root).items()
+                  if role == 2.0 or (role == 1.0 and src < n_takeover_episodes))
+
+
+def _last_metrics(log: Path) -> dict:
+    """The last `key:value` metrics line lerobot-train logged."""
+    lines = [line for line in log.read_text().splitlines() if " loss:" in line and "step:" in line]
+    if not lines:
+        return {}
+    metrics = {}
+    for token in lines[-1].split(" "):
+        if ":" in token:
+            key, _, value = token.partition(":")
+            try:
+                metrics[key] = float(value.rstrip("%"))
+            except ValueError:
+                continue
+    return metrics

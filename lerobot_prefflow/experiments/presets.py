@@ -1,0 +1,50 @@
+"""Benchmark presets: how much data, training and evaluation each stage gets."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+
+
+@dataclass(frozen=True)
+class Preset:
+    name: str
+    tasks: tuple[str, ...]
+    demos: int  # expert demonstrations per task (base training + zero-gradient anchors)
+    base_steps: int  # pi05_small training steps per task
+    base_batch: int
+    takeover_episodes: int  # takeover rollouts of the frozen base per task
+    failed_rollouts: int  # failed base rollouts for the QGF critic
+    scorer_steps: int
+    scorer_batch: int
+    bc_steps: int  # Intervention BC fine-tuning steps
+    val_episodes: int  # validation trials for choosing λ (disjoint seeds)
+    eval_episodes: int  # reported trials per task and method
+    guidance_grid: tuple[float, ...]  # λ candidates (validation picks one)
+    data_sizes: tuple[int, ...]  # takeover episodes for the data-quantity figure
+    training_seeds: tuple[int, ...] = (0,)
+    episode_length: int | None = None  # None: the env's default (10 s)
+    image_size: int = 64
+    latency_repeats: int = 30
+    videos: int = 1  # frozen-vs-guided episode videos per task
+    extra: dict = field(default_factory=dict)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+PRESETS: dict[str, Preset] = {
+    # Minutes on a laptop CPU: every stage and every table, at toy sizes (numbers are not meaningful).
+    "quick": Preset(
+        name="quick", tasks=("usb",), demos=6, base_steps=40, base_batch=8, takeover_episodes=4,
+        failed_rollouts=2, scorer_steps=20, scorer_batch=8, bc_steps=10, val_episodes=2, eval_episodes=3,
+        guidance_grid=(0.5, 2.0), data_sizes=(0, 2, 4), episode_length=90, latency_repeats=5,
+    ),
+    # The paper's protocol (50 demos, 50 takeover episodes, 50 trials per task and method), sized for ≤ 3 h on
+    # 2 CPU cores where possible.
+    "paper": Preset(
+        name="paper", tasks=("ethernet", "usb", "sata", "charger"), demos=50, base_steps=2000, base_batch=32,
+        takeover_episodes=50, failed_rollouts=50, scorer_steps=600, scorer_batch=32, bc_steps=400,
+        val_episodes=20, eval_episodes=50, guidance_grid=(0.25, 0.5, 1.0, 2.0, 4.0),
+        data_sizes=(0, 10, 20, 30, 40, 50),
+    ),
+}

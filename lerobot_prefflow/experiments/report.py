@@ -1,0 +1,162 @@
+"""Tables, figures and the JSON of every number, in the paper's layout."""
+
+from __future__ import annotations
+
+import json
+import platform
+from pathlib import Path
+
+from .stats import wilson_interval
+
+METHOD_NAMES = {
+    "frozen": "Frozen pi05_small", "interv_bc": "Intervention BC", "qgf": "QGF (outcome critic)",
+    "prefflow": "**PreferenceFlow**",
+}
+
+
+def cell(result: dict | None) -> str:
+    if result is None:
+        return "—"
+    if result.get("unstable"):
+        return "unstable"
+    lo, hi = wilson_interval(result["successes"], result["episodes"])
+    return f"{100 * result['success_rate']:.0f} [{100 * lo:.0f}, {100 * hi:.0f}]"
+
+
+def mean_rate(results: list[dict | None]) -> float | None:
+    rates = [r["success_rate"] for r in results if r is not None and not r.get("unstable")]
+    return 100 * sum(rates) / len(rates) if len(rates) == len(results) and rates else None
+
+
+def _fmt(x: float | None, signed: bool = False) -> str:
+    return "—" if x is None else (f"{x:+.1f}" if signed else f"{x:.1f}")
+
+
+def table(rows: list[tuple[str, dict]], tasks: list[str], delta_vs: dict | None = None) -> list[str]:
+    """rows: (label, {task: result}) → markdown lines with per-task cells, mean and Δ vs the first row."""
+    head = "| Method | " + " | ".join(tasks) + " | Mean ↑ |" + (" Δ vs base (pp) |" if delta_vs is not None else "")
+    lines = [head, "|" + "---|" * (len(tasks) + 2 + (delta_vs is not None))]
+    base_mean = mean_rate([delta_vs.get(t) for t in tasks]) if delta_vs is not None else None
+    for label, per_task in rows:
+        m = mean_rate([per_task.get(t) for t in tasks])
+        line = f"| {label} | " + " | ".join(cell(per_task.get(t)) for t in tasks) + f" | {_fmt(m)} |"
+        if delta_vs is not None:
+            line += f" {_fmt(None if m is None or base_mean is None else m - base_mean, signed=True)} |"
+        lines.append(line)
+    return lines
+
+
+def write_report(results: dict, out_md: Path, out_json: Path, figures_dir: Path, command: str) -> None:
+    tasks = results["tasks"]
+    r = results["methods"]  # method → task → result
+    out_json.parent.mkdir(parents=True, exist_ok=True)
+    figures_dir.mkdir(parents=True, exist_ok=True)
+    out_json.write_text(json.dumps(results, indent=2, default=str))
+    _plot_data_curve(results, figures_dir / "data_size.png")
+    _plot_grad_norms(results, figures_dir / "grad_norm_per_flow_step.png")
+    rel = lambda p: Path(p).relative_to(out_md.parent).as_posix() if Path(p).is_relative_to(out_md.parent) else str(p)  # noqa: E731
+
+    md = [f"# Simulated reproduction: preset `{results['preset']['name']}`", "",
+          f"Command: `{command}`  ", f"Machine: {results['machine']}  ",
+          f"Training seeds: {results['preset']['training_seeds']}; trials per task and method: "
+          f"{results['preset']['eval_episodes']} (evaluation seeds, disjoint from data and validation seeds); "
+          f"λ chosen on {results['preset']['val_episodes']} validation episodes per task from "
+          f"{list(results['preset']['guidance_grid'])}.  ",
+          "Cells: success % [95 % Wilson interval]; Mean is the arithmetic mean over tasks.", ""]
+    if results["preset"]["name"] == "quick":
+        md += ["> The quick preset checks that every stage runs; its toy sizes make the numbers meaningless.", ""]
+    md += ["## Table I: main results", ""]
+    md += table([(METHOD_NAMES[m], r.get(m, {})) for m in ("frozen", "interv_bc", "qgf", "prefflow")], tasks,
+                delta_vs=r.get("frozen", {}))
+    md += ["", "Chosen λ per task: " + ", ".join(f"{t}: {results['chosen_lambda'].get(t)}" for t in tasks), ""]
+    md += ["## Table II: gradient-objective ablation", "",
+           "Fixed guidance = the full model's λ; adjusted = the best λ ≤ that on validation episodes.", "",
+           "| Training objective | Fixed guidance | Adjusted guidance |", "|---|---|---|"]
+    for key, label in (("prefflow", "Full objective"), ("no_cap", "Without gradient-cap loss"),
+                       ("no_zero", "Without zero-gradient loss"), ("pref_only", "Preference loss only")):
+        fixed = r.get(key if key == "prefflow" else f"{key}@fixed", {})
+        adjusted = r.get(key if key == "prefflow" else f"{key}@adjusted", {})
+        md.append(f"| {label} | {_fmt(mean_rate([fixed.get(t) for t in tasks]))} | "
+                  f"{_fmt(mean_rate([adjusted.get(t) for t in tasks]))} |")
+    md += ["", "## Table III: architecture ablation", ""]
+    md += table([("Cross-attention + temporal self-attention", r.get("temporal_sa", {})),
+                 ("Per-step cross-attention (ours)", r.get("prefflow", {}))], tasks)
+    md += ["", "## Table IV: score-based selection and negative control", ""]
+    md += table([("Preference reranking (5 samples)", r.get("rerank5", {})), ("PreferenceFlow", r.get("prefflow", {})),
+                 ("Randomized preference labels", r.get("random_labels", {}))], tasks)
+    md += ["", "## Frozen features the scorer reads", ""]
+    md += table([("Prefix hidden states (default)", r.get("prefflow", {})),
+                 ("Prefix input embeddings", r.get("prefix_embeddings", {}))], tasks)
+    md += ["", "## Intervention data quantity", "", f"![success vs takeover episodes]({rel(figures_dir / 'data_size.png')})",
+           "", "| takeover episodes | " + " | ".join(map(str, results["data_curve"]["sizes"])) + " |",
+           "|---|" + "---|" * len(results["data_curve"]["sizes"]),
+           "| mean success % | " + " | ".join(_fmt(x) for x in results["data_curve"]["mean_success"]) + " |", ""]
+    md += ["## Chunk latency (same run, same machine)", "", "| mode | median ms | p10–p90 ms |", "|---|---|---|"]
+    for mode, lat in results.get("latency", {}).items():
+        if isinstance(lat, dict):
+            md.append(f"| {mode} | {lat['median_ms']:.1f} | {lat['p10_ms']:.1f}–{lat['p90_ms']:.1f} |")
+    if "latency" in results and "guided_over_base" in results["latency"]:
+        md.append(f"\nguided / base = {results['latency']['guided_over_base']:.2f}, "
+                  f"rerank / base = {results['latency']['rerank_over_base']:.2f}")
+    md += ["", "## ‖∇F‖ per flow step during deployment", "",
+           f"![grad norms]({rel(figures_dir / 'grad_norm_per_flow_step.png')})", ""]
+    if results.get("videos"):
+        md += ["## Episode videos (frozen vs guided, same seed)", ""]
+        md += [f"- [{Path(v).name}]({rel(v)})" for v in results["videos"]]
+        md.append("")
+    md += ["## Data", "", "| task | demos | takeover episodes | takeover s / episode | pairs | anchors | base success "
+           "during takeovers |", "|---|---|---|---|---|---|---|"]
+    for t in tasks:
+        d = results["data"].get(t, {})
+        md.append(f"| {t} | {d.get('demos')} | {d.get('takeover_episodes')} | {_fmt(d.get('takeover_seconds'))} | "
+                  f"{d.get('pairs')} | {d.get('anchors')} | {_fmt(d.get('base_success_with_takeovers'))} |")
+    md += ["", "Every number above is in the JSON: `" + rel(out_json) + "`.", ""]
+    out_md.parent.mkdir(parents=True, exist_ok=True)
+    out_md.write_text("\n".join(md))
+
+
+def machine_description() -> str:
+    import os
+
+    return f"{platform.platform()}, {os.cpu_count()} CPU cores, Python {platform.python_version()}, no GPU"
+
+
+def _plot_data_curve(results: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    curve = results["data_curve"]
+    fig, ax = plt.subplots(figsize=(4.5, 3.2))
+    ax.plot(curve["sizes"], [y if y is not None else float("nan") for y in curve["mean_success"]], "o-")
+    ax.set_xlabel("takeover episodes per task")
+    ax.set_ylabel("mean success (%)")
+    ax.set_ylim(0, 100)
+    ax.grid(alpha=0.3)
+    ax.set_title("PreferenceFlow vs intervention data")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def _plot_grad_norms(results: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(4.5, 3.2))
+    for label, per_task in results.get("grad_norms", {}).items():
+        for task, norms in per_task.items():
+            if norms:
+                ts = [1 - i / len(norms) for i in range(len(norms))]
+                ax.plot(ts, norms, marker=".", label=f"{label} / {task}")
+    ax.set_xlabel("flow time t (1 = noise → 0 = action)")
+    ax.set_ylabel("mean ‖∇F(s, â0)‖")
+    ax.invert_xaxis()
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=6)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)

@@ -1,0 +1,64 @@
+"""Cached, resumable pipeline stages.
+
+A stage is a function that writes its result into a fresh folder. Its cache key is a hash of everything it
+depends on (its own settings and the keys of the stages it reads), stored beside the result in `stage.json`.
+A stage whose folder holds a `stage.json` with the same key is skipped; anything else is (re)built in a temporary
+sibling folder and moved into place only when it finished, so an interrupted run never leaves a half-written
+result that looks complete.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import shutil
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+logger = logging.getLogger(__name__)
+STAGE_FILE = "stage.json"
+
+
+def stage_key(inputs: dict[str, Any]) -> str:
+    blob = json.dumps(inputs, sort_keys=True, default=str).encode()
+    return hashlib.sha256(blob).hexdigest()[:16]
+
+
+@dataclass
+class StageResult:
+    name: str
+    path: Path
+    key: str
+    skipped: bool
+    info: dict
+
+
+def run_stage(name: str, out_dir: Path, inputs: dict[str, Any], build: Callable[[Path], dict | None],
+              force: bool = False) -> StageResult:
+    """Run `build(tmp_dir)` unless `out_dir` already holds the result for these `inputs`."""
+    out_dir = Path(out_dir)
+    key = stage_key(inputs)
+    marker = out_dir / STAGE_FILE
+    if not force and marker.is_file():
+        recorded = json.loads(marker.read_text())
+        if recorded.get("key") == key:
+            logger.info("stage %s: cached (%s)", name, out_dir)
+            return StageResult(name, out_dir, key, True, recorded.get("info", {}))
+    tmp = out_dir.with_name(out_dir.name + ".partial")
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    tmp.mkdir(parents=True)
+    logger.info("stage %s: building %s", name, out_dir)
+    start = time.time()
+    info = build(tmp) or {}
+    info["seconds"] = round(time.time() - start, 1)
+    (tmp / STAGE_FILE).write_text(json.dumps({"name": name, "key": key, "inputs": inputs, "info": info},
+                                             indent=2, default=str))
+    if out_dir.exists():
+        shutil.rmtree(out_dir)
+    tmp.rename(out_dir)
+    return StageResult(name, out_dir, key, False, info)
