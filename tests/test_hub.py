@@ -26,8 +26,6 @@ from safetensors.torch import load_file, save_file
 from lerobot_prefflow import hub
 from lerobot_prefflow.base import BaseResolutionError, fingerprint_weights
 
-from .conftest import ACTION_DIM, CAMERAS, STATE_DIM
-
 PAIRS_REPO = "local/prefflow_pairs_synthetic"
 EXPECTED_FILES = {
     "README.md", "config.json", "model.safetensors", "train_config.json",
@@ -254,8 +252,7 @@ def no_pickle():
 
 def test_round_trip_through_hub_cache_with_revisions(trained, base_dir, other_base_dir, pairs_dir, offline_cache,
                                                      monkeypatch, tmp_path):
-    recorder, out = trained
-    files = dict(recorder.repos["alice/scorer"])
+    _, out = trained
     # The base on the "Hub" too, and the scorer re-published against it (what `prefflow-push --base_path` does).
     base_commit = "1" * 40
     write_hub_cache(offline_cache, "alice/base", folder_files(base_dir), base_commit, ("main",))
