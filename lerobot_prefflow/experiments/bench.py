@@ -226,7 +226,7 @@ def main(argv: list[str] | None = None) -> int:
                         help="where results.md, results.json and figures go (default: docs/ for paper, "
                              "<workdir>/docs for quick)")
     args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s", force=True)
 
     preset = PRESETS[args.preset]
     if args.tasks:

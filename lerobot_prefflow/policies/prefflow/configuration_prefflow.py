@@ -59,6 +59,11 @@ class PrefflowConfig(PreTrainedConfig):
     n_action_steps: int = 10  # actions executed per chunk before replanning
 
     # --- Training --------------------------------------------------------------------------------------------
+    # Encode every training frame with the frozen base once and reuse it (see lerobot_prefflow.feature_cache):
+    # a training step then costs only the scorer. float16 is compact; float32 reproduces uncached training.
+    use_feature_cache: bool = False
+    feature_cache_dtype: Literal["float16", "float32"] = "float16"
+    feature_cache_dir: str | None = None  # default: ~/.cache/lerobot-prefflow/features
     optimizer_lr: float = 3e-4
     optimizer_betas: tuple[float, float] = (0.9, 0.999)
     optimizer_eps: float = 1e-8
@@ -105,6 +110,8 @@ class PrefflowConfig(PreTrainedConfig):
             raise ValueError(
                 f"prefflow: `inference_mode` must be 'guided', 'rerank' or 'base', got {self.inference_mode!r}."
             )
+        if self.feature_cache_dtype not in ("float16", "float32"):
+            raise ValueError(f"prefflow: `feature_cache_dtype` must be float16 or float32, got {self.feature_cache_dtype!r}.")
         if self.objective not in ("preference", "outcome"):
             raise ValueError(f"prefflow: `objective` must be 'preference' or 'outcome', got {self.objective!r}.")
         if self.feature_source not in ("prefix_embeddings", "prefix_hidden_states"):

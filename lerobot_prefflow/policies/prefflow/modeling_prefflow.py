@@ -21,7 +21,14 @@ from lerobot.policies.pretrained import PreTrainedPolicy, T
 from lerobot.utils.constants import ACTION
 
 from ...backbone import PI05Backbone
-from ...base import BASE_WEIGHTS, BaseResolutionError, fingerprint_weights, load_frozen_base, resolve_base
+from ...base import (
+    BASE_WEIGHTS,
+    BaseResolutionError,
+    fingerprint_mismatch_message,
+    fingerprint_weights,
+    load_frozen_base,
+    resolve_base,
+)
 from ...data.schema import (
     HUMAN_CHUNK,
     OUTCOME,
@@ -76,13 +83,11 @@ class PrefflowPolicy(PrefflowHubMixin, PreTrainedPolicy):
         if config.base_fingerprint is None:
             config.base_fingerprint = fingerprint
         elif config.base_fingerprint != fingerprint:
-            message = (
-                f"This scorer was trained on a base with weights {config.base_fingerprint}, but `{config.base_path}` "
-                f"has {fingerprint}. Point `--policy.base_path` at the base it was trained on"
-            )
+            message = fingerprint_mismatch_message(config.base_fingerprint, fingerprint, config.base_path,
+                                                   config.base_revision)
             if not config.allow_base_mismatch:
-                raise BaseResolutionError(message + ", or pass `--policy.allow_base_mismatch=true` to use it anyway.")
-            logger.warning(message + "; continuing because allow_base_mismatch=true.")
+                raise BaseResolutionError(message)
+            logger.warning("%s Continuing because allow_base_mismatch=true.", message)
         object.__setattr__(self, "_frozen_base", base)  # not a submodule: no parameters, no state_dict entries
         self.backbone = PI05Backbone(base, config.feature_source)
 
@@ -118,7 +123,36 @@ class PrefflowPolicy(PrefflowHubMixin, PreTrainedPolicy):
             dropout=config.scorer_dropout,
         ).to(self.backbone.device)
         self.last_guidance_stats: GuidanceStats | None = None
+        self._feature_cache = None
+        if config.use_feature_cache and dataset_meta is not None:
+            self._feature_cache = self._open_feature_cache(resolved, fingerprint, dataset_meta)
         self.reset()
+
+    def _open_feature_cache(self, resolved, fingerprint: str, dataset_meta):
+        """Load (or build once) the conditioning cache of the training dataset; see feature_cache.py."""
+        from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+        from ...feature_cache import build_cache, cache_key, default_cache_root
+        from .processor_prefflow import make_prefflow_pre_post_processors
+
+        cfg = self.config
+        key = cache_key(fingerprint, resolved.path, cfg.feature_source, Path(dataset_meta.root),
+                        cfg.feature_cache_dtype)
+        directory = Path(cfg.feature_cache_dir or default_cache_root()) / key
+        preprocessor, _ = make_prefflow_pre_post_processors(cfg)
+        dataset = LeRobotDataset(dataset_meta.repo_id, root=dataset_meta.root)
+        cache = build_cache(directory, self.backbone, preprocessor, dataset, dtype=cfg.feature_cache_dtype)
+        logger.info("prefflow: conditioning cache %s (%d frames, %.1f KiB/frame)", directory, cache.meta["frames"],
+                    cache.bytes_per_frame / 1024)
+        return cache
+
+    def conditioning(self, batch: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
+        """Frozen conditioning tokens (B, P, D) and mask (B, P): from the cache when enabled, else one prefix pass."""
+        if self._feature_cache is not None and "index" in batch:
+            return self._feature_cache.lookup(batch["index"], self.backbone.device)
+        with torch.no_grad():
+            encoded = self.backbone.encode(batch)
+        return encoded.tokens, encoded.mask
 
     # ----------------------------------------------------------------------------------------------------------
     @property
@@ -155,11 +189,10 @@ class PrefflowPolicy(PrefflowHubMixin, PreTrainedPolicy):
         if missing:
             raise KeyError(f"prefflow: the batch has no {missing}; train on a dataset made by `prefflow-pairs`.")
         cfg, k = self.config, self.config.scored_steps
-        with torch.no_grad():
-            encoded = self.backbone.encode(batch)
-        context = self.scorer.project_context(encoded.tokens)
+        tokens, token_mask = self.conditioning(batch)
+        context = self.scorer.project_context(tokens)
         if cfg.objective == "outcome":
-            return self._outcome_loss(batch, context, encoded.mask)
+            return self._outcome_loss(batch, context, token_mask)
         role = batch[ROLE].reshape(-1)
         pairs, anchors = role == ROLE_PAIR, role == ROLE_ANCHOR
         human = batch[HUMAN_CHUNK][:, :k].float()
@@ -174,7 +207,7 @@ class PrefflowPolicy(PrefflowHubMixin, PreTrainedPolicy):
             flip = flip[pairs].to(human.device)[:, None, None]
             h, r = human[pairs], robot[pairs]
             preferred, rejected = torch.where(flip, r, h), torch.where(flip, h, r)
-            ctx, mask = context[pairs], encoded.mask[pairs]
+            ctx, mask = context[pairs], token_mask[pairs]
             scores, grads = score_and_gradient(
                 self.scorer, torch.cat([ctx, ctx]), torch.cat([mask, mask]), torch.cat([preferred, rejected]),
                 create_graph=True,
@@ -194,7 +227,7 @@ class PrefflowPolicy(PrefflowHubMixin, PreTrainedPolicy):
                 )
         if anchors.any() and cfg.lambda_zero > 0:
             noisy = noisy_anchor_actions(human[anchors], cfg.anchor_noise_std)
-            _, g_anchor = score_and_gradient(self.scorer, context[anchors], encoded.mask[anchors], noisy,
+            _, g_anchor = score_and_gradient(self.scorer, context[anchors], token_mask[anchors], noisy,
                                              create_graph=True)
             zero_loss = zero_gradient_loss(g_anchor)
             logs["grad_norm_anchors"] = gradient_norm(g_anchor).mean().item()
