@@ -115,13 +115,15 @@ class Benchmark:
 
     # 3. ---------------------------------------------------------------------------------------------------
     def takeovers(self, task: str, base: StageResult, n_episodes: int | None = None, name: str = "takeovers",
-                  max_takeovers: int | None = None, seed_offset: int = 0) -> StageResult:
+                  max_takeovers: int | None = None, seed_offset: int = 0, require_takeover: bool = True
+                  ) -> StageResult:
         from lerobot_prefflow.sim.recording import make_env
         from lerobot_prefflow.sim.takeovers import GateConfig, LeRobotPolicyAdapter, env_config_for, record_takeovers
 
         p = self.preset
         n = n_episodes or p.takeover_episodes
         inputs = {"base": base.key, "episodes": n, "max_takeovers": max_takeovers, "seed_offset": seed_offset,
+                  "require_takeover": require_takeover,
                   "image_size": p.image_size, "episode_length": p.episode_length}
 
         def build(tmp: Path) -> dict:
@@ -132,7 +134,8 @@ class Benchmark:
                 gate = GateConfig(max_takeovers=max_takeovers) if max_takeovers is not None else None
                 summary = record_takeovers(policy, task, n, tmp / "dataset", repo_id=f"local/{name}_{task}",
                                            image_size=p.image_size, episode_length=p.episode_length,
-                                           gate_cfg=gate, seed_offset=seed_offset, progress=False, env=env)
+                                           gate_cfg=gate, seed_offset=seed_offset, progress=False, env=env,
+                                           require_takeover=require_takeover)
             finally:
                 env.close()
             return {k: v for k, v in summary.items() if k != "per_episode"}
@@ -199,7 +202,7 @@ class Benchmark:
 
         p = self.preset
         rollouts = self.takeovers(task, base, n_episodes=max(p.failed_rollouts * 2, 4), name="rollouts",
-                                  max_takeovers=0, seed_offset=50_000)
+                                  max_takeovers=0, seed_offset=50_000, require_takeover=False)
         inputs = {"base": base.key, "demos": demos.key, "rollouts": rollouts.key, "steps": p.scorer_steps,
                   "seed": seed}
 

@@ -37,7 +37,7 @@ PRESETS: dict[str, Preset] = {
     "quick": Preset(
         name="quick", tasks=("usb",), demos=6, base_steps=40, base_batch=8, takeover_episodes=4,
         failed_rollouts=2, scorer_steps=20, scorer_batch=8, bc_steps=10, val_episodes=2, eval_episodes=3,
-        guidance_grid=(0.5, 2.0), data_sizes=(0, 2, 4), episode_length=90, latency_repeats=5,
+        guidance_grid=(0.5, 2.0), data_sizes=(0, 2, 4), episode_length=150, latency_repeats=5,
     ),
     # The paper's protocol (50 demos, 50 takeover episodes, 50 trials per task and method), sized for ≤ 3 h on
     # 2 CPU cores where possible.

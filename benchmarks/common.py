@@ -1,0 +1,77 @@
+"""Shared set-up for the benchmarks: a small pi05 base, a prefflow policy on it, and timing helpers."""
+
+from __future__ import annotations
+
+import os
+import resource
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+import lerobot_policy_prefflow  # noqa: E402,F401
+
+CAMERAS = ["observation.images.wrist", "observation.images.front", "observation.images.side"]
+
+
+def small_setup(workdir: Path | None = None, **policy_overrides):
+    """A pi05_small base like the benchmark's (3 cameras at 64 px, state 10, action 4) and a prefflow policy."""
+    from lerobot.configs import FeatureType, PolicyFeature
+
+    from lerobot_prefflow.policies.pi05_small.checkpoint import write_pi05_small_checkpoint
+    from lerobot_prefflow.policies.prefflow.configuration_prefflow import PrefflowConfig
+    from lerobot_prefflow.policies.prefflow.modeling_prefflow import PrefflowPolicy
+    from lerobot_prefflow.policies.prefflow.processor_prefflow import make_prefflow_pre_post_processors
+
+    workdir = Path(workdir or tempfile.mkdtemp(prefix="prefflow-bench-"))
+    base = workdir / "base"
+    if not (base / "model.safetensors").exists():
+        write_pi05_small_checkpoint(base, CAMERAS, 10, 4)
+    config = PrefflowConfig(base_path=str(base), device="cpu", push_to_hub=False,
+                            output_features={"action": PolicyFeature(FeatureType.ACTION, (4,))}, **policy_overrides)
+    policy = PrefflowPolicy(config)
+    pre, post = make_prefflow_pre_post_processors(config)
+    return workdir, policy, pre, post
+
+
+def raw_batch(batch_size: int, seed: int = 0) -> dict:
+    g = torch.Generator().manual_seed(seed)
+    batch = {cam: torch.rand(batch_size, 3, 64, 64, generator=g) for cam in CAMERAS}
+    batch["observation.state"] = torch.rand(batch_size, 10, generator=g) * 2 - 1
+    batch["action"] = torch.rand(batch_size, 4, generator=g) * 2 - 1
+    batch["task"] = ["insert the usb connector into the port"] * batch_size
+    robot = torch.rand(batch_size, 10, 4, generator=g) - 0.5
+    batch["observation.prefflow.robot_chunk"] = robot
+    batch["observation.prefflow.human_chunk"] = robot + 0.3
+    batch["observation.prefflow.role"] = torch.tensor([[1.0 if i % 2 == 0 else 2.0] for i in range(batch_size)])
+    batch["index"] = torch.arange(batch_size)
+    return batch
+
+
+def timeit(fn, repeats: int, warmup: int = 3) -> dict:
+    for _ in range(warmup):
+        fn()
+    samples = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        fn()
+        samples.append(1000 * (time.perf_counter() - start))
+    return {"median_ms": statistics.median(samples), "p10_ms": float(np.percentile(samples, 10)),
+            "p90_ms": float(np.percentile(samples, 90)), "repeats": repeats}
+
+
+def peak_rss_mib() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
+def print_table(title: str, header: list[str], rows: list[list]) -> None:
+    print(f"\n{title}\n")
+    print("| " + " | ".join(header) + " |")
+    print("|" + "---|" * len(header))
+    for row in rows:
+        print("| " + " | ".join(f"{x:.2f}" if isinstance(x, float) else str(x) for x in row) + " |")
