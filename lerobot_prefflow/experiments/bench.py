@@ -59,7 +59,8 @@ def run_task(bench: Benchmark, task: str, until: str) -> dict:
     out["data"].update(pairs=pairs.info.get("pairs"), anchors=pairs.info.get("anchors"))
     if until == "pairs":
         return out
-    scorers = {v: bench.scorer(task, base, pairs, v, seed) for v in SCORER_VARIANTS}
+    variants = SCORER_VARIANTS if p.ablations else {"full": SCORER_VARIANTS["full"]}
+    scorers = {v: bench.scorer(task, base, pairs, v, seed) for v in variants}
     subsets = {}
     for n in p.data_sizes:
         if 0 < n < p.takeover_episodes:
@@ -93,13 +94,14 @@ def run_task(bench: Benchmark, task: str, until: str) -> dict:
     out["chosen_lambda"] = lam
     out["validation_sweep"] = sweep
     report("prefflow", scorers["full"], {"guidance_weight": lam})
-    for variant in ("no_cap", "no_zero", "pref_only"):
+    for variant in ("no_cap", "no_zero", "pref_only") if p.ablations else ():
         report(f"{variant}@fixed", scorers[variant], {"guidance_weight": lam}, label=f"{variant}_fixed")
         lam_v, _ = choose_lambda(bench, task, scorers[variant], variant, [g for g in grid if g <= lam])
         report(f"{variant}@adjusted", scorers[variant], {"guidance_weight": lam_v}, label=f"{variant}_adjusted")
-    for variant in ("temporal_sa", "random_labels", "prefix_embeddings"):
+    for variant in ("temporal_sa", "random_labels", "prefix_embeddings") if p.ablations else ():
         report(variant, scorers[variant], {"guidance_weight": lam})
-    report("rerank5", scorers["full"], {"inference_mode": "rerank", "rerank_candidates": 5})
+    if p.ablations:
+        report("rerank5", scorers["full"], {"inference_mode": "rerank", "rerank_candidates": 5})
     curve = {}
     for size in p.data_sizes:
         if size == 0:

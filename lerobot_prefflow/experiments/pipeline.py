@@ -24,6 +24,14 @@ from .stages import StageResult, run_stage
 logger = logging.getLogger(__name__)
 BIN = Path(sys.executable).parent
 REPO_CONFIGS = Path(__file__).resolve().parents[2] / "configs"
+BASE_CONFIG = REPO_CONFIGS / "sim" / "base_pi05_small.json"
+SCORER_CONFIG = REPO_CONFIGS / "sim" / "scorer_prefflow.json"
+
+
+def _file_hash(path: Path) -> str:
+    import hashlib
+
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()[:16]
 
 # Scorer variants: (name, lerobot-train --policy.* overrides). "full" is PreferenceFlow.
 SCORER_VARIANTS: dict[str, dict] = {
@@ -102,11 +110,12 @@ class Benchmark:
     # 2. ---------------------------------------------------------------------------------------------------
     def base(self, task: str, demos: StageResult) -> StageResult:
         p = self.preset
-        inputs = {"demos": demos.key, "steps": p.base_steps, "batch": p.base_batch, "seed": p.training_seeds[0]}
+        inputs = {"demos": demos.key, "steps": p.base_steps, "batch": p.base_batch, "seed": p.training_seeds[0],
+                  "config": _file_hash(BASE_CONFIG)}
 
         def build(tmp: Path) -> dict:
             ckpt = lerobot_train(tmp, demos.path / "dataset", p.base_steps, p.base_batch,
-                                 [f"--config_path={REPO_CONFIGS / 'sim' / 'base_pi05_small.json'}"],
+                                 [f"--config_path={BASE_CONFIG}"],
                                  p.training_seeds[0], "train_base")
             (tmp / "model").symlink_to(ckpt.relative_to(tmp))
             return {"checkpoint": str(ckpt.relative_to(tmp))}
@@ -163,11 +172,11 @@ class Benchmark:
         overrides = SCORER_VARIANTS[variant]
         label = label or variant
         inputs = {"base": base.key, "pairs": pairs.key, "variant": overrides, "steps": p.scorer_steps,
-                  "batch": p.scorer_batch, "seed": seed, "episodes": episodes}
+                  "batch": p.scorer_batch, "seed": seed, "episodes": episodes, "config": _file_hash(SCORER_CONFIG)}
 
         def build(tmp: Path) -> dict:
-            args = [f"--config_path={REPO_CONFIGS / 'sim' / 'scorer_prefflow.json'}",
-                    f"--policy.base_path={(base.path / 'model').resolve()}"]
+            args = [f"--config_path={SCORER_CONFIG}", f"--policy.base_path={(base.path / 'model').resolve()}",
+                    f"--policy.feature_cache_dir={self.workdir.resolve() / 'feature_cache'}"]
             args += [f"--policy.{k}={str(v).lower() if isinstance(v, bool) else v}" for k, v in overrides.items()]
             if episodes is not None:
                 args.append(f"--dataset.episodes=[{','.join(map(str, episodes))}]")
@@ -204,7 +213,7 @@ class Benchmark:
         rollouts = self.takeovers(task, base, n_episodes=max(p.failed_rollouts * 2, 4), name="rollouts",
                                   max_takeovers=0, seed_offset=50_000, require_takeover=False)
         inputs = {"base": base.key, "demos": demos.key, "rollouts": rollouts.key, "steps": p.scorer_steps,
-                  "seed": seed}
+                  "seed": seed, "config": _file_hash(SCORER_CONFIG)}
 
         def build(tmp: Path) -> dict:
             per_episode = json.loads((rollouts.path / "dataset" / "meta" / "prefflow_takeovers.json").read_text())
@@ -213,8 +222,8 @@ class Benchmark:
             if failed:
                 sources.append((rollouts.path / "dataset", 0.0, failed))
             info = outcome_dataset(sources, tmp / "dataset", num_steps=10)
-            args = [f"--config_path={REPO_CONFIGS / 'sim' / 'scorer_prefflow.json'}",
-                    f"--policy.base_path={(base.path / 'model').resolve()}", "--policy.objective=outcome"]
+            args = [f"--config_path={SCORER_CONFIG}", f"--policy.base_path={(base.path / 'model').resolve()}",
+                    f"--policy.feature_cache_dir={self.workdir.resolve() / 'feature_cache'}", "--policy.objective=outcome"]
             ckpt = lerobot_train(tmp, tmp / "dataset", p.scorer_steps, p.scorer_batch, args, seed, "train_qgf")
             (tmp / "model").symlink_to(ckpt.relative_to(tmp))
             return {**info, "failed_rollouts_used": len(failed)}

@@ -26,6 +26,7 @@ class Preset:
     image_size: int = 64
     latency_repeats: int = 30
     videos: int = 1  # frozen-vs-guided episode videos per task
+    ablations: bool = True  # False: Table I only (frozen, Intervention BC, QGF, PreferenceFlow)
     extra: dict = field(default_factory=dict)
 
     def to_dict(self) -> dict:
@@ -48,3 +49,7 @@ PRESETS: dict[str, Preset] = {
         data_sizes=(0, 10, 20, 30, 40, 50),
     ),
 }
+# Table I of the paper protocol only, on one task: what fits in about an hour on 2 CPU cores.
+PRESETS["main"] = Preset(**{**PRESETS["paper"].to_dict(), "name": "main", "tasks": ("usb",), "base_steps": 3000,
+                            "ablations": False, "data_sizes": (0, 50),
+                            "val_episodes": 10})

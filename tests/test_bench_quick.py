@@ -1,0 +1,77 @@
+"""`prefflow-bench --preset=quick` end to end: every stage's artifacts and every table of the results file."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+BIN = Path(sys.executable).parent
+
+
+@pytest.fixture(scope="module")
+def quick_run(tmp_path_factory) -> Path:
+    work = tmp_path_factory.mktemp("bench")
+    env = dict(os.environ, HF_HUB_OFFLINE="1", MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"), WANDB_MODE="disabled",
+               HF_LEROBOT_HOME=str(work / "lerobot_home"), PREFFLOW_CACHE=str(work / "cache"))
+    proc = subprocess.run([str(BIN / "prefflow-bench"), "--preset=quick", f"--workdir={work / 'bench'}"],
+                          cwd=work, env=env, capture_output=True, text=True, timeout=1800)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-6000:]
+    return work / "bench"
+
+
+def test_every_stage_produced_its_artifacts(quick_run):
+    task = quick_run / "usb"
+    for stage in ("demos", "base", "takeovers", "pairs"):
+        assert (task / stage / "stage.json").is_file(), stage
+    assert (task / "demos" / "dataset" / "meta" / "info.json").is_file()
+    assert (task / "base" / "model" / "model.safetensors").is_file()
+    takeovers = json.loads((task / "takeovers" / "stage.json").read_text())["info"]
+    assert takeovers["episodes"] == 4 and takeovers["episodes_with_takeover"] == 4
+    pairs = json.loads((task / "pairs" / "stage.json").read_text())["info"]
+    assert pairs["pairs"] > 0 and pairs["anchors"] > 0
+    scorers = {p.name for p in (task / "scorers").iterdir() if (p / "stage.json").is_file()}
+    assert {"full_s0", "no_cap_s0", "no_zero_s0", "pref_only_s0", "temporal_sa_s0", "random_labels_s0",
+            "prefix_embeddings_s0", "data2_s0"} <= scorers
+    for name in scorers:
+        assert (task / "scorers" / name / "model" / "model.safetensors").is_file()
+    for baseline in ("interv_bc_s0", "qgf_s0"):
+        assert (task / "baselines" / baseline / "model" / "model.safetensors").is_file()
+    evals = list((task / "evals").glob("*/result.json"))
+    assert len(evals) >= 15
+    result = json.loads(evals[0].read_text())
+    assert len(result["successes"]) == len(result["seeds"]) and all(s >= 300_000 or 200_000 <= s < 300_000
+                                                                       for s in result["seeds"])
+
+
+def test_results_have_every_table(quick_run):
+    docs = quick_run / "docs"
+    md = (docs / "results.md").read_text()
+    for heading in ("Table I", "Table II", "Table III", "Table IV", "Frozen features", "Intervention data quantity",
+                    "Chunk latency", "per flow step"):
+        assert heading in md, heading
+    results = json.loads((docs / "results.json").read_text())
+    methods = results["methods"]
+    for key in ("frozen", "interv_bc", "qgf", "prefflow", "no_cap@fixed", "no_cap@adjusted", "no_zero@fixed",
+                "no_zero@adjusted", "pref_only@fixed", "pref_only@adjusted", "temporal_sa", "rerank5",
+                "random_labels", "prefix_embeddings"):
+        entry = methods[key]["usb"]
+        assert entry["episodes"] == 3 and 0 <= entry["successes"] <= 3
+    assert results["data_curve"]["sizes"] == [0, 2, 4]
+    assert results["latency"]["guided_over_base"] > 0
+    assert (docs / "figures" / "data_size.png").stat().st_size > 1000
+    assert (docs / "figures" / "grad_norm_per_flow_step.png").stat().st_size > 1000
+    assert all(Path(v).is_file() for v in results["videos"])
+
+
+def test_rerun_is_fully_cached(quick_run, tmp_path):
+    env = dict(os.environ, HF_HUB_OFFLINE="1", WANDB_MODE="disabled")
+    proc = subprocess.run([str(BIN / "prefflow-bench"), "--preset=quick", f"--workdir={quick_run}",
+                           "--stage=pairs"], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0
+    log = proc.stdout + proc.stderr
+    assert "building" not in log and log.count(": cached") >= 4
