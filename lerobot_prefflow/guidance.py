@@ -34,15 +34,20 @@ class GuidanceStats:
 
 
 def preference_gradient(
-    scorer: PreferenceScorer, context: Tensor, context_mask: Tensor, actions: Tensor
+    scorer: PreferenceScorer, context: Tensor, context_mask: Tensor, actions: Tensor,
+    keys_values: list[tuple[Tensor, Tensor]] | None = None,
 ) -> Tensor:
     """∇_a F(s, a) for actions (B, K, A), computed even inside `torch.inference_mode()` (lerobot-eval uses it).
 
-    Inference-mode tensors cannot enter an autograd graph, so the inputs are cloned outside inference mode.
+    Inference-mode tensors cannot enter an autograd graph, so those are cloned outside inference mode.
     """
+    def usable(t: Tensor) -> Tensor:
+        return t.clone() if t.is_inference() else t
+
     with torch.inference_mode(False), torch.enable_grad():
         _, grads = score_and_gradient(
-            scorer, context.clone(), context_mask.clone(), actions.clone(), create_graph=False
+            scorer, usable(context), usable(context_mask), actions.clone(), create_graph=False,
+            keys_values=keys_values,
         )
     return grads
 
@@ -61,15 +66,18 @@ def make_guided_denoise_fn(
         return lambda x_t, t: backbone.velocity(encoded, x_t, t)
 
     k, a = num_scored_steps, backbone.action_dim
-    # The scorer's view of the state does not change across flow steps: project it once per chunk.
+    # The scorer's view of the state does not change across flow steps: project it (and, for our scorer, its
+    # attention keys/values) once per chunk; each flow step then only runs the K action queries.
     with torch.inference_mode(False), torch.no_grad():
         context = scorer.project_context(encoded.tokens.clone())
-    mask = encoded.mask
+        precompute = getattr(scorer, "precompute_keys_values", None)
+        keys_values = precompute(context) if precompute is not None else None
+    mask = encoded.mask.clone()
 
     def guided_velocity(x_t: Tensor, t: Tensor) -> Tensor:
         v = backbone.velocity(encoded, x_t, t)  # (B, H, padded_A), frozen
         clean = x_t - t[:, None, None] * v  # â0
-        grads = preference_gradient(scorer, context, mask, clean[:, :k, :a])  # (B, K, A)
+        grads = preference_gradient(scorer, context, mask, clean[:, :k, :a], keys_values)  # (B, K, A)
         step = guidance_weight * grads
         finite = torch.isfinite(step).flatten(1).all(dim=1)
         step = torch.where(finite[:, None, None], step, torch.zeros_like(step))

@@ -31,11 +31,18 @@ class MultiHeadAttention(nn.Module):
         self.out = nn.Linear(width, width)
         self.dropout = nn.Dropout(dropout)
 
-    def forward(self, queries: Tensor, context: Tensor, context_pad: Tensor | None = None) -> Tensor:
+    def keys_values(self, context: Tensor) -> tuple[Tensor, Tensor]:
+        """Per-head keys and values of the context, each (B, h, P, w/h)."""
+        b, p, w = context.shape
+        k, v = self.kv(context).view(b, p, 2, self.num_heads, w // self.num_heads).permute(2, 0, 3, 1, 4)
+        return k, v
+
+    def forward(self, queries: Tensor, context: Tensor, context_pad: Tensor | None = None,
+                keys_values: tuple[Tensor, Tensor] | None = None) -> Tensor:
         b, n, w = queries.shape
         h = self.num_heads
         q = self.q(queries).view(b, n, h, w // h).transpose(1, 2)  # (B, h, N, w/h)
-        k, v = self.kv(context).view(b, context.shape[1], 2, h, w // h).permute(2, 0, 3, 1, 4)  # (B, h, P, w/h)
+        k, v = keys_values if keys_values is not None else self.keys_values(context)  # (B, h, P, w/h)
         logits = q @ k.transpose(-1, -2) * (w // h) ** -0.5  # (B, h, N, P)
         if context_pad is not None:
             logits = logits.masked_fill(context_pad[:, None, None, :], float("-inf"))
@@ -53,8 +60,9 @@ class CrossAttentionBlock(nn.Module):
         self.mlp_norm = nn.LayerNorm(width)
         self.mlp = nn.Sequential(nn.Linear(width, 2 * width), nn.GELU(), nn.Linear(2 * width, width))
 
-    def forward(self, queries: Tensor, context: Tensor, context_pad: Tensor) -> Tensor:
-        attended = self.attn(self.query_norm(queries), context, context_pad)
+    def forward(self, queries: Tensor, context: Tensor, context_pad: Tensor,
+                keys_values: tuple[Tensor, Tensor] | None = None) -> Tensor:
+        attended = self.attn(self.query_norm(queries), context, context_pad, keys_values)
         return attended + self.mlp(self.mlp_norm(attended))
 
 
@@ -113,13 +121,19 @@ class PreferenceScorer(nn.Module):
         """(B, P, D) → (B, P, width). Depends only on the state: compute it once per chunk, not per flow step."""
         return self.context_proj(tokens)
 
-    def step_scores(self, context: Tensor, context_mask: Tensor, actions: Tensor) -> Tensor:
+    def precompute_keys_values(self, context: Tensor) -> list[tuple[Tensor, Tensor]]:
+        """Each block's attention keys/values: state-only, so guidance computes them once per chunk."""
+        return [block.attn.keys_values(context) for block in self.blocks]
+
+    def step_scores(self, context: Tensor, context_mask: Tensor, actions: Tensor,
+                    keys_values: list[tuple[Tensor, Tensor]] | None = None) -> Tensor:
         """Per-step scores f_j, (B, K).
 
         Args:
             context: (B, P, width) from `project_context`.
             context_mask: (B, P) bool, True for valid tokens.
             actions: (B, K, A) normalised actions, the first K steps of the chunk, real dims only.
+            keys_values: optional output of `precompute_keys_values(context)`.
         """
         if actions.shape[1:] != (self.num_steps, self.action_dim):
             raise ValueError(
@@ -127,20 +141,22 @@ class PreferenceScorer(nn.Module):
             )
         h = self.action_proj(actions) + self.step_embedding
         pad = ~context_mask.bool()
-        for block in self.blocks:
-            h = block(h, context, pad)
+        for i, block in enumerate(self.blocks):
+            h = block(h, context, pad, None if keys_values is None else keys_values[i])
         if self.temporal is not None:
             h = self.temporal(h)
         h = self.head_hidden(self.head_norm(h))
         return (h * self.head_weight).sum(-1) + self.head_bias
 
-    def forward(self, context: Tensor, context_mask: Tensor, actions: Tensor) -> Tensor:
+    def forward(self, context: Tensor, context_mask: Tensor, actions: Tensor,
+                keys_values: list[tuple[Tensor, Tensor]] | None = None) -> Tensor:
         """F(s, a) = mean_j f_j, shape (B,)."""
-        return self.step_scores(context, context_mask, actions).mean(-1)
+        return self.step_scores(context, context_mask, actions, keys_values).mean(-1)
 
 
 def score_and_gradient(
-    scorer: PreferenceScorer, context: Tensor, context_mask: Tensor, actions: Tensor, create_graph: bool
+    scorer: PreferenceScorer, context: Tensor, context_mask: Tensor, actions: Tensor, create_graph: bool,
+    keys_values: list[tuple[Tensor, Tensor]] | None = None,
 ) -> tuple[Tensor, Tensor]:
     """F(s, a) and ∇_a F, the one gradient helper shared by the training penalties and by guidance.
 
@@ -151,6 +167,7 @@ def score_and_gradient(
         parameters (for the gradient-cap and zero-gradient losses).
     """
     actions = actions if actions.requires_grad else actions.detach().requires_grad_(True)
-    scores = scorer(context, context_mask, actions)
+    scores = scorer(context, context_mask, actions) if keys_values is None else \
+        scorer(context, context_mask, actions, keys_values=keys_values)
     (grads,) = torch.autograd.grad(scores.sum(), actions, create_graph=create_graph)
     return scores, grads

@@ -42,7 +42,7 @@ def test_every_stage_produced_its_artifacts(quick_run):
     for baseline in ("interv_bc_s0", "qgf_s0"):
         assert (task / "baselines" / baseline / "model" / "model.safetensors").is_file()
     evals = list((task / "evals").glob("*/result.json"))
-    assert len(evals) >= 15
+    assert len(evals) >= 15  # Table I–IV methods, validation sweeps and the data curve
     result = json.loads(evals[0].read_text())
     assert len(result["successes"]) == len(result["seeds"]) and all(s >= 300_000 or 200_000 <= s < 300_000
                                                                        for s in result["seeds"])
@@ -60,7 +60,7 @@ def test_results_have_every_table(quick_run):
                 "no_zero@adjusted", "pref_only@fixed", "pref_only@adjusted", "temporal_sa", "rerank5",
                 "random_labels", "prefix_embeddings"):
         entry = methods[key]["usb"]
-        assert entry["episodes"] == 3 and 0 <= entry["successes"] <= 3
+        assert entry["episodes"] == 2 and 0 <= entry["successes"] <= 2
     assert results["data_curve"]["sizes"] == [0, 2, 4]
     assert results["latency"]["guided_over_base"] > 0
     assert (docs / "figures" / "data_size.png").stat().st_size > 1000

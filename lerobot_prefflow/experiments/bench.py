@@ -14,6 +14,7 @@ import argparse
 import json
 import logging
 import shlex
+import shutil
 import statistics
 import sys
 import time
@@ -247,6 +248,13 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     results = aggregate(preset, per_task)
     docs = args.docs or (Path("docs") if preset.name == "paper" else workdir / "docs")
+    (docs / "videos").mkdir(parents=True, exist_ok=True)
+    copied = []
+    for video in results["videos"]:  # small mp4s, kept beside the results so they can be committed
+        target = docs / "videos" / Path(video).name
+        shutil.copy(video, target)
+        copied.append(str(target))
+    results["videos"] = copied
     command = "prefflow-bench " + " ".join(shlex.quote(a) for a in (argv if argv is not None else sys.argv[1:]))
     write_report(results, docs / "results.md", docs / "results.json", docs / "figures", command)
     print(f"results: {docs / 'results.md'}")

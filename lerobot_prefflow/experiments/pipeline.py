@@ -66,7 +66,7 @@ def lerobot_train(out: Path, dataset_root: Path, steps: int, batch: int, policy_
     cmd = [str(BIN / "lerobot-train"), *policy_args, f"--dataset.repo_id=local/{dataset_root.name}",
            f"--dataset.root={dataset_root}", f"--output_dir={out / 'train'}", f"--steps={steps}",
            f"--save_freq={steps}", f"--batch_size={batch}", f"--seed={seed}", "--policy.device=cpu",
-           "--policy.push_to_hub=false", "--wandb.enable=false", "--num_workers=1", f"--log_freq={max(1, steps // 20)}"]
+           "--policy.push_to_hub=false", "--wandb.enable=false", "--num_workers=0", f"--log_freq={max(1, steps // 20)}"]
     _run(cmd, out / f"{log_name}.log")
     return out / "train" / "checkpoints" / "last" / "pretrained_model"
 
@@ -132,7 +132,7 @@ class Benchmark:
         p = self.preset
         n = n_episodes or p.takeover_episodes
         inputs = {"base": base.key, "episodes": n, "max_takeovers": max_takeovers, "seed_offset": seed_offset,
-                  "require_takeover": require_takeover,
+                  "require_takeover": require_takeover, "drift_after": p.gate_drift_after,
                   "image_size": p.image_size, "episode_length": p.episode_length}
 
         def build(tmp: Path) -> dict:
@@ -140,7 +140,11 @@ class Benchmark:
             try:
                 policy = LeRobotPolicyAdapter(base.path / "model", env_config_for(task, "deploy", p.image_size,
                                                                                    p.episode_length))
-                gate = GateConfig(max_takeovers=max_takeovers) if max_takeovers is not None else None
+                gate = GateConfig()
+                if max_takeovers is not None:
+                    gate.max_takeovers = max_takeovers
+                if p.gate_drift_after is not None:
+                    gate.drift_after = p.gate_drift_after
                 summary = record_takeovers(policy, task, n, tmp / "dataset", repo_id=f"local/{name}_{task}",
                                            image_size=p.image_size, episode_length=p.episode_length,
                                            gate_cfg=gate, seed_offset=seed_offset, progress=False, env=env,

@@ -27,6 +27,7 @@ class Preset:
     latency_repeats: int = 30
     videos: int = 1  # frozen-vs-guided episode videos per task
     ablations: bool = True  # False: Table I only (frozen, Intervention BC, QGF, PreferenceFlow)
+    gate_drift_after: int | None = None  # takeover gate: steps before "drifting away" counts (None: the sim's)
     extra: dict = field(default_factory=dict)
 
     def to_dict(self) -> dict:
@@ -36,9 +37,9 @@ class Preset:
 PRESETS: dict[str, Preset] = {
     # Minutes on a laptop CPU: every stage and every table, at toy sizes (numbers are not meaningful).
     "quick": Preset(
-        name="quick", tasks=("usb",), demos=6, base_steps=40, base_batch=8, takeover_episodes=4,
-        failed_rollouts=2, scorer_steps=20, scorer_batch=8, bc_steps=10, val_episodes=2, eval_episodes=3,
-        guidance_grid=(0.5, 2.0), data_sizes=(0, 2, 4), episode_length=150, latency_repeats=5,
+        name="quick", tasks=("usb",), demos=4, base_steps=20, base_batch=8, takeover_episodes=4,
+        failed_rollouts=2, scorer_steps=10, scorer_batch=8, bc_steps=5, val_episodes=1, eval_episodes=2,
+        guidance_grid=(0.5, 2.0), data_sizes=(0, 2, 4), episode_length=60, gate_drift_after=20, latency_repeats=5,
     ),
     # The paper's protocol (50 demos, 50 takeover episodes, 50 trials per task and method), sized for ≤ 3 h on
     # 2 CPU cores where possible.

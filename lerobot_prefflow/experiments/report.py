@@ -41,7 +41,8 @@ def table(rows: list[tuple[str, dict]], tasks: list[str], delta_vs: dict | None 
         m = mean_rate([per_task.get(t) for t in tasks])
         line = f"| {label} | " + " | ".join(cell(per_task.get(t)) for t in tasks) + f" | {_fmt(m)} |"
         if delta_vs is not None:
-            line += f" {_fmt(None if m is None or base_mean is None else m - base_mean, signed=True)} |"
+            delta = None if m is None or base_mean is None or per_task is delta_vs else m - base_mean
+            line += f" {_fmt(delta, signed=True)} |"
         lines.append(line)
     return lines
 
