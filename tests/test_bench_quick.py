@@ -18,10 +18,11 @@ def quick_run(tmp_path_factory) -> Path:
     work = tmp_path_factory.mktemp("bench")
     env = dict(os.environ, HF_HUB_OFFLINE="1", MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"), WANDB_MODE="disabled",
                HF_LEROBOT_HOME=str(work / "lerobot_home"), PREFFLOW_CACHE=str(work / "cache"))
-    proc = subprocess.run([str(BIN / "prefflow-bench"), "--preset=quick", f"--workdir={work / 'bench'}"],
+    # No --workdir: the default, relative `outputs/bench/quick`, exactly as the README's command runs it.
+    proc = subprocess.run([str(BIN / "prefflow-bench"), "--preset=quick"],
                           cwd=work, env=env, capture_output=True, text=True, timeout=1800)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-6000:]
-    return work / "bench"
+    return work / "outputs" / "bench" / "quick"
 
 
 def test_every_stage_produced_its_artifacts(quick_run):

@@ -84,7 +84,7 @@ class Benchmark:
 
     def __init__(self, preset: Preset, workdir: Path, force: tuple[str, ...] = ()):
         self.preset = preset
-        self.workdir = Path(workdir)
+        self.workdir = Path(workdir).resolve()  # subprocesses run in other folders
         self.force = set(force)
 
     def _stage(self, name: str, path: Path, inputs: dict, build) -> StageResult:
