@@ -66,7 +66,7 @@ def test_results_have_every_table(quick_run):
     assert results["latency"]["guided_over_base"] > 0
     assert (docs / "figures" / "data_size.png").stat().st_size > 1000
     assert (docs / "figures" / "grad_norm_per_flow_step.png").stat().st_size > 1000
-    assert all(Path(v).is_file() for v in results["videos"])
+    assert len(results["videos"]) == 2 and all((docs / v).is_file() for v in results["videos"])
 
 
 def test_rerun_is_fully_cached(quick_run, tmp_path):

@@ -253,7 +253,7 @@ def main(argv: list[str] | None = None) -> int:
     for video in results["videos"]:  # small mp4s, kept beside the results so they can be committed
         target = docs / "videos" / Path(video).name
         shutil.copy(video, target)
-        copied.append(str(target))
+        copied.append(target.relative_to(docs).as_posix())  # relative to the results folder
     results["videos"] = copied
     command = "prefflow-bench " + " ".join(shlex.quote(a) for a in (argv if argv is not None else sys.argv[1:]))
     write_report(results, docs / "results.md", docs / "results.json", docs / "figures", command)

@@ -103,7 +103,7 @@ def write_report(results: dict, out_md: Path, out_json: Path, figures_dir: Path,
            f"![grad norms]({rel(figures_dir / 'grad_norm_per_flow_step.png')})", ""]
     if results.get("videos"):
         md += ["## Episode videos (frozen vs guided, same seed)", ""]
-        md += [f"- [{Path(v).name}]({rel(v)})" for v in results["videos"]]
+        md += [f"- [{Path(v).name}]({v})" for v in results["videos"]]
         md.append("")
     md += ["## Data", "", "| task | demos | takeover episodes | takeover s / episode | pairs | anchors | base success "
            "during takeovers |", "|---|---|---|---|---|---|---|"]
