@@ -36,7 +36,7 @@ def test_observation_action_info_contract():
         assert set(obs["pixels"]) == {"wrist", "front", "side"}
         for img in obs["pixels"].values():
             assert img.shape == (64, 64, 3) and img.dtype == np.uint8
-        assert obs["agent_pos"].shape == (10,) and obs["agent_pos"].dtype == np.float32
+        assert obs["agent_pos"].shape == (13,) and obs["agent_pos"].dtype == np.float32
         assert INFO_KEYS <= set(info) and info["is_success"] is False
         assert env.action_space.shape == (4,)
         assert env._max_episode_steps == sim.DEFAULT_EPISODE_LENGTH
@@ -177,11 +177,34 @@ def test_reset_uses_only_the_seed():
     env.reset(seed=12)
     env.reset(seed=11)
     assert np.array_equal(env.port_pose, p1)
+
+
+
+def test_port_detector_is_unbiased_at_demo_and_biased_at_deploy():
+    """The state's port estimate: same port poses on both splits, a calibrated detector only at ``demo``."""
+    demo = PrefFlowInsertionEnv(task="usb", observation_type="agent_pos")
     deploy = PrefFlowInsertionEnv(task="usb", split="deploy", observation_type="agent_pos")
-    poses = np.array([deploy.reset(seed=s) and deploy.port_pose for s in range(200)])
-    demo_poses = np.array([env.reset(seed=s) and env.port_pose for s in range(200)])
-    assert np.abs(demo_poses[:, :2]).max() <= 0.015 and np.abs(poses[:, :2]).max() > 0.02
-    assert np.abs(poses[:, 2]).max() > np.abs(demo_poses[:, 2]).max()
+    errors = {}
+    for name, env in (("demo", demo), ("deploy", deploy)):
+        rows = []
+        for s in range(300):
+            obs, _ = env.reset(seed=s)
+            assert np.allclose(obs["agent_pos"][10:], env.port_estimate, atol=1e-6)
+            assert np.abs(env.port_pose[:2]).max() <= 0.015
+            rows.append(env.port_estimate - env.port_pose)
+        errors[name] = np.array(rows)
+    for name, env in (("demo", demo), ("deploy", deploy)):
+        noise_xy, noise_yaw = env.split_spec.port_estimate_noise
+        standard_error = np.array([noise_xy, noise_xy, noise_yaw]) / np.sqrt(len(errors[name]))
+        assert np.all(np.abs(errors[name].mean(0) - env.split_spec.port_estimate_bias) < 4 * standard_error)
+    assert np.abs(deploy.split_spec.port_estimate_bias[:2]).max() > 2 * deploy.split_spec.port_estimate_noise[0]
+    assert demo.split_spec.port_estimate_bias == (0.0, 0.0, 0.0)
+    assert errors["demo"][:, 0].std() == pytest.approx(demo.split_spec.port_estimate_noise[0], rel=0.2)
+    assert errors["deploy"][:, 2].std() == pytest.approx(deploy.split_spec.port_estimate_noise[1], rel=0.2)
+    for s in (0, 7):  # the estimate does not change the port and start poses a seed gives
+        demo.reset(seed=s)
+        deploy.reset(seed=s)
+        assert np.array_equal(demo.port_pose, deploy.port_pose)
 
 
 @pytest.mark.parametrize("task", TASKS)
@@ -220,7 +243,7 @@ def test_env_config_features_and_vector_env():
     cfg = PrefFlowInsertionEnvConfig(task="ethernet", episode_length=20, split="deploy")
     assert cfg.type == "prefflow_insertion" and cfg.gym_id == "prefflow_insertion/ethernet"
     pf = env_to_policy_features(cfg)
-    assert pf["observation.state"].shape == (10,) and pf["action"].shape == (4,)
+    assert pf["observation.state"].shape == (13,) and pf["action"].shape == (4,)
     assert {k: v.shape for k, v in pf.items() if k.startswith("observation.images")} == {
         f"observation.images.{c}": (3, 64, 64) for c in ("wrist", "front", "side")
     }
@@ -231,7 +254,7 @@ def test_env_config_features_and_vector_env():
         assert list(vec.call("task_description")) == ["insert the ethernet cable into the port"] * 2
         batch = preprocess_observation(obs)
         assert batch["observation.images.front"].shape == (2, 3, 64, 64)
-        assert batch["observation.state"].shape == (2, 10)
+        assert batch["observation.state"].shape == (2, 13)
         _, _, _, _, info = vec.step(np.stack([vec.envs[i].unwrapped.target for i in range(2)]))
         assert info["is_success"].shape == (2,)
         assert vec.envs[0].unwrapped.split == "deploy"

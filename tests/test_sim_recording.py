@@ -53,7 +53,7 @@ def tiny_act(tmp_path_factory) -> Path:
     from lerobot.policies.act.configuration_act import ACTConfig
     from lerobot.policies.act.modeling_act import ACTPolicy
 
-    inp = {"observation.state": PolicyFeature(FeatureType.STATE, (10,))}
+    inp = {"observation.state": PolicyFeature(FeatureType.STATE, (13,))}
     for c in CAMS:
         inp[f"observation.images.{c}"] = PolicyFeature(FeatureType.VISUAL, (3, 64, 64))
     cfg = ACTConfig(
@@ -64,8 +64,9 @@ def tiny_act(tmp_path_factory) -> Path:
     torch.manual_seed(0)
     policy = ACTPolicy(cfg)
     stats = {
-        "observation.state": {"mean": torch.zeros(10), "std": torch.full((10,), 0.05)},
-        "action": {"mean": torch.tensor([0.0, 0.0, 0.03, 0.0]), "std": torch.tensor([0.02, 0.02, 0.03, 0.1])},
+        "observation.state": {"mean": torch.zeros(13), "std": torch.full((13,), 0.05)},
+        # Centred 5 cm off the board centre, so the random policy drifts away from the port and needs takeovers.
+        "action": {"mean": torch.tensor([0.05, 0.05, 0.03, 0.0]), "std": torch.tensor([0.02, 0.02, 0.03, 0.1])},
     }
     for c in CAMS:
         stats[f"observation.images.{c}"] = {"mean": torch.full((3, 1, 1), 0.5), "std": torch.full((3, 1, 1), 0.25)}
@@ -85,7 +86,13 @@ def test_demos_cli_writes_a_valid_dataset_and_refuses_to_overwrite(tmp_path, cap
     ds = _load(root)
     assert ds.meta.total_episodes == 2
     assert set(ds.meta.video_keys) == {f"observation.images.{c}" for c in CAMS}
-    assert tuple(ds.meta.features["observation.state"]["shape"]) == (10,)
+    assert tuple(ds.meta.features["observation.state"]["shape"]) == (13,)
+    from lerobot_prefflow.data.stats import global_quantiles
+
+    exact = global_quantiles(root, ["observation.state", "action"])  # not LeRobot's averaged per-episode ones
+    for key in exact:
+        np.testing.assert_allclose(np.asarray(ds.meta.stats[key]["q01"]), exact[key]["q01"], rtol=1e-6)
+        np.testing.assert_allclose(np.asarray(ds.meta.stats[key]["q99"]), exact[key]["q99"], rtol=1e-6)
     assert INTERVENTION_KEY not in ds.meta.features
     item = ds[0]
     assert item["observation.images.front"].shape == (3, 64, 64)
@@ -223,7 +230,7 @@ def test_takeovers_cli_with_a_real_lerobot_policy(tiny_act, tmp_path):
     assert ds.meta.total_frames == sum(e["steps"] for e in stats["per_episode"]) == 240  # random ACT never inserts
     flags = np.array(ds.hf_dataset[INTERVENTION_KEY]).reshape(-1)
     assert int(flags.sum()) == sum(e["takeover_steps"] for e in stats["per_episode"])
-    assert all(e["takeovers"] >= 1 for e in stats["per_episode"])  # drifting random policy gets corrected
+    assert all(e["takeovers"] >= 1 for e in stats["per_episode"])  # the drifting random policy gets corrected
     assert [e["seed"] for e in stats["per_episode"]] == seeds.episode_seeds("takeovers", 2)
 
 

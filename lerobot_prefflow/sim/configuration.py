@@ -17,11 +17,11 @@ from lerobot.envs.configs import EnvConfig
 from lerobot.utils.constants import ACTION, OBS_IMAGES, OBS_STATE
 
 import lerobot_prefflow.sim as _sim  # registers the gym ids (gymnasium only)
-from lerobot_prefflow.sim.tasks import SPLITS, TASKS
+from lerobot_prefflow.sim.tasks import ACTION_NAMES, SPLITS, STATE_NAMES, TASKS
 
 CAMERAS = ("wrist", "front", "side")
-STATE_DIM = 10
-ACTION_DIM = 4
+STATE_DIM = len(STATE_NAMES)
+ACTION_DIM = len(ACTION_NAMES)
 
 
 @EnvConfig.register_subclass("prefflow_insertion")
@@ -34,8 +34,8 @@ class PrefFlowInsertionEnvConfig(EnvConfig):
         fps: control rate; fixed by the simulation at 30 Hz.
         episode_length: time limit in control steps (gym ``max_episode_steps``).
         image_size: side of the square camera images (pixels) for the wrist, front and side cameras.
-        split: ``demo`` (narrow nominal distribution the demos come from) or ``deploy`` (wider port poses,
-            shifted front camera and lighting); see lerobot_prefflow/sim/README.md.
+        split: ``demo`` (narrow nominal distribution the demos come from) or ``deploy`` (shifted front camera,
+            hence a biased port detector, and changed lighting); see lerobot_prefflow/sim/README.md.
         obs_type: ``pixels_agent_pos`` (default) or ``agent_pos`` (state only, no rendering).
     """
 

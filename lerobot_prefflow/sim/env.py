@@ -1,8 +1,9 @@
 """``PrefFlowInsertionEnv``: a MuJoCo precision-insertion gymnasium env (one connector task per instance).
 
-Observation: ``{"pixels": {"wrist", "front", "side"}: (H, W, 3) uint8, "agent_pos": (10,) float32}`` where
-``agent_pos = [tip x, y, z, yaw, tip vx, vy, vz, wrist fx, fy, fz]`` (metres, rad, m/s, newtons; the force is
-the contact load carried by the wrist, in the world frame, so pressing down on the board gives fz > 0).
+Observation: ``{"pixels": {"wrist", "front", "side"}: (H, W, 3) uint8, "agent_pos": (13,) float32}`` where
+``agent_pos = [tip x, y, z, yaw, tip vx, vy, vz, wrist fx, fy, fz, port x, y, yaw estimate]`` (metres, rad, m/s,
+newtons; the force is the contact load carried by the wrist, in the world frame, so pressing down on the board
+gives fz > 0; the port estimate is the cell's port detector, see :class:`~lerobot_prefflow.sim.tasks.SplitSpec`).
 Action: ``[x, y, z, yaw]``, an absolute target for the peg tip. The env limits the change per step to
 ``MAX_STEP_POS`` (x, y) / ``MAX_STEP_Z`` / ``MAX_STEP_YAW`` relative to the previous target and clips to the workspace.
 ``info`` (reset and every step): ``is_success``, ``insertion_depth`` (m the tip is below the board top),
@@ -28,7 +29,7 @@ import numpy as np  # noqa: E402
 from gymnasium import spaces  # noqa: E402
 
 from lerobot_prefflow.sim import scene  # noqa: E402
-from lerobot_prefflow.sim.tasks import get_split, get_task, misalignment, wrap_angle  # noqa: E402
+from lerobot_prefflow.sim.tasks import STATE_NAMES, get_split, get_task, misalignment, wrap_angle  # noqa: E402
 
 MAX_STEP_POS = 0.01  # m per control step in x and y (0.3 m/s)
 MAX_STEP_Z = 0.002  # m per control step in z (6 cm/s). Faster descents let the soft contact "capture" a peg
@@ -36,8 +37,6 @@ MAX_STEP_Z = 0.002  # m per control step in z (6 cm/s). Faster descents let the 
 #                     ~1.1-1.2 x clearance jams (1 cm/step: ~1.7 x), so the clearance stays the precision knob.
 MAX_STEP_YAW = 0.1  # rad per control step
 SUCCESS_ALIGN_SLACK = 0.00015  # m beyond the clearance still counted as aligned (contact compliance)
-STATE_NAMES = ["x", "y", "z", "yaw", "vx", "vy", "vz", "fx", "fy", "fz"]
-ACTION_NAMES = ["x", "y", "z", "yaw"]
 
 
 def _make_renderer(model, height: int, width: int):
@@ -98,6 +97,7 @@ class PrefFlowInsertionEnv(gym.Env):
         self._ctrl_lo = scene.WORKSPACE_LO.copy()
         self._ctrl_hi = scene.WORKSPACE_HI.copy()
         self.port_pose = np.zeros(3)  # x, y, yaw of the port in the world
+        self.port_estimate = np.zeros(3)  # what the cell's port detector reports (in the state)
         self._target = np.zeros(4)
         self.elapsed_steps = 0
 
@@ -162,6 +162,7 @@ class PrefFlowInsertionEnv(gym.Env):
             "tip_vel": self.data.qvel[:3].copy(),
             "wrist_force": self.wrist_force(),
             "port_pose": self.port_pose.copy(),
+            "port_estimate": self.port_estimate.copy(),
             "target": self.target,
             "is_success": self._is_success(err),
         }
@@ -201,7 +202,7 @@ class PrefFlowInsertionEnv(gym.Env):
 
     def _obs(self) -> dict:
         force = self.wrist_force()
-        state = np.concatenate([self.data.qpos[:4], self.data.qvel[:3], force]).astype(np.float32)
+        state = np.concatenate([self.data.qpos[:4], self.data.qvel[:3], force, self.port_estimate]).astype(np.float32)
         obs = {"agent_pos": state}
         if self.observation_type == "pixels_agent_pos":
             obs["pixels"] = {c: self.render_camera(c) for c in self.cameras}
@@ -226,6 +227,10 @@ class PrefFlowInsertionEnv(gym.Env):
                 self.port_pose[2] + rng.uniform(-1, 1) * sp.start_yaw_range,
             ]
         )
+        # Drawn after the start pose so that port and start poses are the same for a seed with or without it.
+        noise_xy, noise_yaw = sp.port_estimate_noise
+        error = rng.normal(size=3) * np.array([noise_xy, noise_xy, noise_yaw])
+        self.port_estimate = self.port_pose + np.asarray(sp.port_estimate_bias) + error
         if options and "start" in options:  # explicit start pose (tests, takeovers from chosen states)
             start = np.asarray(options["start"], dtype=float)
         start = np.clip(start, self._ctrl_lo, self._ctrl_hi)

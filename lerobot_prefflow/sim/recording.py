@@ -14,11 +14,10 @@ from pathlib import Path
 
 import numpy as np
 
-from lerobot_prefflow.sim.tasks import get_task
+from lerobot_prefflow.data.stats import write_global_quantiles
+from lerobot_prefflow.sim.tasks import ACTION_NAMES, STATE_NAMES, get_task
 
 CAMERAS = ("wrist", "front", "side")
-STATE_NAMES = ["x", "y", "z", "yaw", "vx", "vy", "vz", "fx", "fy", "fz"]
-ACTION_NAMES = ["x", "y", "z", "yaw"]
 INTERVENTION_KEY = "intervention"  # lerobot/rollout/context.py: DAgger datasets' per-frame flag
 
 
@@ -76,6 +75,8 @@ def atomic_dataset(root: str | Path, repo_id: str, features: dict, fps: int = 30
     finally:
         try:
             ds.finalize()
+            if ok:
+                write_global_quantiles(tmp)  # LeRobot 0.6.1 averages per-episode quantiles; see data/stats.py
         except Exception:  # noqa: BLE001 - finalize after a failure is best effort
             if ok:
                 raise

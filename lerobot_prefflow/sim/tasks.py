@@ -17,6 +17,9 @@ from dataclasses import dataclass, field
 
 TASKS = ("ethernet", "usb", "sata", "charger")
 SPLITS = ("demo", "deploy")
+# The env's state vector (``agent_pos`` / ``observation.state``) and action, by name.
+STATE_NAMES = ("x", "y", "z", "yaw", "vx", "vy", "vz", "fx", "fy", "fz", "port_x", "port_y", "port_yaw")
+ACTION_NAMES = ("x", "y", "z", "yaw")
 
 
 @dataclass(frozen=True)
@@ -121,8 +124,12 @@ TASK_SPECS: dict[str, TaskSpec] = {
 class SplitSpec:
     """Episode distribution. ``demo`` is the narrow nominal one the demos come from; ``deploy`` is shifted.
 
-    The deployment gap combines three shifts (sim.md §7): a wider port-pose range (extrapolation), a 1 cm / ~2°
-    shift of the front camera and a lighting/colour change. The clearance is the task's and does not change.
+    Every split also models the port detector a real cell uses to find the port (a fixed camera's fiducial
+    estimate): the state carries ``port pose + bias + per-episode error``. At ``demo`` the detector was just
+    calibrated (no bias, tens of microns of error). ``deploy`` is the same cell weeks later: the front camera has
+    moved by a few millimetres, which biases the detector by a fraction of a millimetre and a fraction of a degree,
+    and the lighting has changed. The port poses, start poses and clearance do not change, so a policy that
+    learned "go where the detector says" fails only locally, at the port, as the paper's pi05 does.
     """
 
     name: str
@@ -131,6 +138,9 @@ class SplitSpec:
     start_xy_range: float  # EE start ~ U(-r, r)^2
     start_z_range: tuple[float, float]  # EE start height above the board top
     start_yaw_range: float
+    # Port detector: estimate = true pose + bias + N(0, noise) drawn once per episode. World frame, (m, m, rad).
+    port_estimate_bias: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    port_estimate_noise: tuple[float, float] = (0.05e-3, math.radians(0.1))  # (xy, yaw) standard deviations
     front_cam_offset: tuple[float, float, float] = (0.0, 0.0, 0.0)
     front_target_offset: tuple[float, float, float] = (0.0, 0.0, 0.0)
     light_dir: tuple[float, float, float] = (-0.3, 0.4, -1.0)
@@ -150,11 +160,13 @@ SPLIT_SPECS: dict[str, SplitSpec] = {
     ),
     "deploy": SplitSpec(
         name="deploy",
-        port_xy_range=0.030,
-        port_yaw_range=math.radians(12.0),
-        start_xy_range=0.035,
+        port_xy_range=0.015,
+        port_yaw_range=math.radians(5.0),
+        start_xy_range=0.03,
         start_z_range=(0.05, 0.08),
-        start_yaw_range=math.radians(10.0),
+        start_yaw_range=math.radians(6.0),
+        port_estimate_bias=(0.35e-3, -0.25e-3, math.radians(0.5)),
+        port_estimate_noise=(0.15e-3, math.radians(0.3)),
         front_cam_offset=(0.010, 0.0, -0.006),
         front_target_offset=(0.006, 0.004, 0.0),
         light_dir=(0.4, 0.2, -1.0),

@@ -25,6 +25,12 @@ def _vocabulary() -> dict[str, int]:
 VOCAB_SIZE = len(_vocabulary())
 
 
+def state_bin_token_ids(n_bins: int = 256) -> list[int]:
+    """Token ids of the state bins ``"0"`` ... ``str(n_bins - 1)``, in bin order."""
+    vocab = _vocabulary()
+    return [vocab[str(i)] for i in range(n_bins)]
+
+
 @lru_cache(maxsize=1)
 def build_prompt_tokenizer():
     """Return a `transformers.PreTrainedTokenizerFast` over the fixed vocabulary (cached: it is immutable)."""

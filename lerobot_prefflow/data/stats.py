@@ -1,0 +1,84 @@
+"""Exact dataset quantiles for pi05's QUANTILES normalisation.
+
+LeRobot 0.6.1 writes ``meta/stats.json`` quantiles as the frame-weighted *mean of per-episode quantiles*
+(``aggregate_feature_stats``; huggingface/lerobot#4156, fix pending in #3801). That pulls q01/q99 inwards, and for
+a feature that is constant within an episode (a port-pose estimate, a goal) it collapses q01 = q99, so pi05's
+normaliser maps states far outside [-1, 1] and its 256-bin state tokens saturate. Measured on 50 simulated USB
+demos: tip x spans ±29 mm but stats.json said q01 = −10.4 mm, q99 = 7.5 mm; the port estimate's q01 = q99.
+
+:func:`write_global_quantiles` recomputes the quantiles over all frames from the dataset's parquet files and
+rewrites them in ``meta/stats.json`` (min, max, mean and std, which LeRobot aggregates correctly, are kept).
+
+    python -m lerobot_prefflow.data.stats --root <dataset root>
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+
+QUANTILES = {"q01": 0.01, "q10": 0.10, "q50": 0.50, "q90": 0.90, "q99": 0.99}
+
+
+def _numeric_features(info: dict) -> list[str]:
+    """Float features stored per frame as a scalar or a vector (LeRobot keeps (A,) stats for chunk features)."""
+    return [k for k, f in info["features"].items()
+            if f["dtype"] in ("float32", "float64") and len(f["shape"]) == 1]
+
+
+def global_quantiles(root: str | Path, keys: list[str] | None = None) -> dict[str, dict[str, list]]:
+    """Quantiles over every frame of the dataset at ``root``, per numeric feature (default: all of them)."""
+    import pyarrow.parquet as pq
+
+    root = Path(root)
+    info = json.loads((root / "meta" / "info.json").read_text())
+    keys = keys if keys is not None else _numeric_features(info)
+    files = sorted((root / "data").rglob("*.parquet"))
+    if not files:
+        raise FileNotFoundError(f"no parquet files under {root / 'data'}; is {root} a LeRobotDataset v3 root?")
+    columns: dict[str, list[np.ndarray]] = {k: [] for k in keys}
+    for file in files:
+        table = pq.read_table(file, columns=keys)
+        for k in keys:
+            column = table.column(k).combine_chunks()
+            flat = column.flatten() if hasattr(column, "flatten") else column
+            columns[k].append(np.asarray(flat.to_numpy(zero_copy_only=False), np.float64).reshape(len(column), -1))
+    out = {}
+    for k in keys:
+        data = np.concatenate(columns[k])
+        shape = tuple(info["features"][k]["shape"])
+        out[k] = {
+            name: np.quantile(data, q, axis=0).reshape(shape).tolist() for name, q in QUANTILES.items()
+        }
+    return out
+
+
+def write_global_quantiles(root: str | Path, keys: list[str] | None = None) -> list[str]:
+    """Replace the quantiles in ``root/meta/stats.json`` by global ones; returns the features rewritten."""
+    root = Path(root)
+    stats_path = root / "meta" / "stats.json"
+    stats = json.loads(stats_path.read_text())
+    quantiles = global_quantiles(root, keys)
+    for key, values in quantiles.items():
+        stats.setdefault(key, {}).update(values)
+    tmp = stats_path.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(stats, indent=4))
+    tmp.replace(stats_path)  # atomic: a crash never leaves a half-written stats.json
+    return sorted(quantiles)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--root", required=True, help="LeRobotDataset v3 root (the folder holding meta/ and data/)")
+    parser.add_argument("--keys", nargs="*", default=None, help="features to fix (default: every numeric one)")
+    args = parser.parse_args(argv)
+    keys = write_global_quantiles(args.root, args.keys)
+    print(f"rewrote global quantiles of {', '.join(keys)} in {Path(args.root) / 'meta' / 'stats.json'}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
