@@ -1,12 +1,15 @@
-"""Chunk latency of the frozen base, guided sampling and reranking, side by side (small pi05, CPU).
+"""Chunk latency of the frozen base, guided sampling (eager and compiled ∇F) and reranking, side by side.
 
-    python benchmarks/latency.py [--repeats 50] [--batch-sizes 1,4,16] [--threads 2]
+    python benchmarks/latency.py [--repeats 50] [--batch-sizes 1,4,16] [--threads 2] [--no-compile]
+
+"guided+compile" is `compile_guidance=True`; its one-off compile happens in the warm-up and is reported apart.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import time
 
 import torch
 
@@ -19,32 +22,46 @@ def main() -> None:
     parser.add_argument("--batch-sizes", default="1,4,16")
     parser.add_argument("--threads", type=int, default=None)
     parser.add_argument("--json", default=None)
+    parser.add_argument("--no-compile", action="store_true", help="skip the compiled-guidance column")
     args = parser.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
     _, policy, pre, _ = small_setup()
-    rows, results = [], {}
+    rows, results, compile_s = [], {}, {}
     for bs in map(int, args.batch_sizes.split(",")):
         batch = pre(raw_batch(bs))
         timings = {}
-        for mode in ("base", "guided", "rerank"):
+        modes = [("base", "base", False), ("guided", "guided", False), ("rerank", "rerank", False)]
+        if not args.no_compile:
+            modes.append(("guided+compile", "guided", True))
+        for name, mode, compiled in modes:
             policy.config.inference_mode = mode
+            policy.config.compile_guidance = compiled
 
             def call():
                 with torch.inference_mode():
                     policy.predict_action_chunk(batch)
 
-            timings[mode] = timeit(call, args.repeats)
+            if compiled:
+                start = time.perf_counter()
+                call()  # compiles for this batch size
+                compile_s[bs] = time.perf_counter() - start
+            timings[name] = timeit(call, args.repeats)
+        policy.config.compile_guidance = False
         base = timings["base"]["median_ms"]
         results[bs] = timings
-        rows.append([bs, base, timings["guided"]["median_ms"], timings["rerank"]["median_ms"],
-                     timings["guided"]["median_ms"] / base, timings["rerank"]["median_ms"] / base,
+        compiled_cells = ([timings["guided+compile"]["median_ms"], timings["guided+compile"]["median_ms"] / base]
+                          if not args.no_compile else ["—", "—"])
+        rows.append([bs, base, timings["guided"]["median_ms"], compiled_cells[0], timings["rerank"]["median_ms"],
+                     timings["guided"]["median_ms"] / base, compiled_cells[1], timings["rerank"]["median_ms"] / base,
                      f"{timings['base']['p10_ms']:.1f}–{timings['base']['p90_ms']:.1f}",
                      f"{timings['guided']['p10_ms']:.1f}–{timings['guided']['p90_ms']:.1f}"])
     print_table(f"Chunk latency, pi05_small, {policy.backbone.num_inference_steps} flow steps, "
                 f"{torch.get_num_threads()} threads, {args.repeats} runs after 3 warm-up (median ms)",
-                ["batch", "base", "guided", "rerank 5", "guided/base", "rerank/base", "base p10–p90",
-                 "guided p10–p90"], rows)
+                ["batch", "base", "guided", "guided+compile", "rerank 5", "guided/base", "compiled/base",
+                 "rerank/base", "base p10–p90", "guided p10–p90"], rows)
+    if compile_s:
+        print("\none-off compile of ∇F (s): " + ", ".join(f"batch {b}: {s:.0f}" for b, s in compile_s.items()))
     print(f"\npeak RSS: {peak_rss_mib():.0f} MiB")
     if args.json:
         with open(args.json, "w") as fh:

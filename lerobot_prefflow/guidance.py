@@ -33,18 +33,47 @@ class GuidanceStats:
     clipped_steps: int = 0  # (sample, step) pairs whose guidance norm was capped
 
 
+GradientFn = Callable[[Tensor, Tensor, Tensor, "list[tuple[Tensor, Tensor]] | None"], Tensor]
+
+
+def compiled_gradient_fn(scorer: PreferenceScorer) -> GradientFn:
+    """∇_a F as one `torch.compile`d function (`torch.func.grad` of the summed score), for guidance.
+
+    Eager autograd runs the scorer's ~25 small ops and their backward one by one; on CPU that dispatch overhead,
+    not arithmetic, is most of the guidance cost (see docs/benchmarks.md). Compiling fuses forward and backward.
+    The first call per input shape compiles (about a minute on 2 CPU cores, needs a C++ compiler); the
+    result matches eager autograd to float precision (tests/test_guidance.py).
+    """
+    from torch.func import grad
+
+    def total_score(actions: Tensor, context: Tensor, context_mask: Tensor, *kv_flat: Tensor) -> Tensor:
+        keys_values = list(zip(kv_flat[0::2], kv_flat[1::2])) if kv_flat else None
+        return scorer(context, context_mask, actions, keys_values=keys_values).sum()
+
+    compiled = torch.compile(grad(total_score), dynamic=False, fullgraph=True)
+
+    def gradient(actions, context, context_mask, keys_values=None):
+        kv_flat = [t for pair in keys_values for t in pair] if keys_values is not None else []
+        return compiled(actions, context, context_mask, *kv_flat)
+
+    return gradient
+
+
 def preference_gradient(
     scorer: PreferenceScorer, context: Tensor, context_mask: Tensor, actions: Tensor,
-    keys_values: list[tuple[Tensor, Tensor]] | None = None,
+    keys_values: list[tuple[Tensor, Tensor]] | None = None, gradient_fn: GradientFn | None = None,
 ) -> Tensor:
     """∇_a F(s, a) for actions (B, K, A), computed even inside `torch.inference_mode()` (lerobot-eval uses it).
 
     Inference-mode tensors cannot enter an autograd graph, so those are cloned outside inference mode.
+    `gradient_fn` (for example `compiled_gradient_fn(scorer)`) replaces eager autograd.
     """
     def usable(t: Tensor) -> Tensor:
         return t.clone() if t.is_inference() else t
 
     with torch.inference_mode(False), torch.enable_grad():
+        if gradient_fn is not None:
+            return gradient_fn(actions.clone(), usable(context), usable(context_mask), keys_values)
         _, grads = score_and_gradient(
             scorer, usable(context), usable(context_mask), actions.clone(), create_graph=False,
             keys_values=keys_values,
@@ -60,6 +89,7 @@ def make_guided_denoise_fn(
     num_scored_steps: int,
     max_guidance_norm: float | None = None,
     stats: GuidanceStats | None = None,
+    gradient_fn: GradientFn | None = None,
 ) -> Callable[[Tensor, Tensor], Tensor]:
     """The `denoise_fn(x_t, t) → v'` that `euler_integrate` calls once per flow step."""
     if guidance_weight == 0.0:
@@ -77,7 +107,7 @@ def make_guided_denoise_fn(
     def guided_velocity(x_t: Tensor, t: Tensor) -> Tensor:
         v = backbone.velocity(encoded, x_t, t)  # (B, H, padded_A), frozen
         clean = x_t - t[:, None, None] * v  # â0
-        grads = preference_gradient(scorer, context, mask, clean[:, :k, :a], keys_values)  # (B, K, A)
+        grads = preference_gradient(scorer, context, mask, clean[:, :k, :a], keys_values, gradient_fn)  # (B, K, A)
         step = guidance_weight * grads
         finite = torch.isfinite(step).flatten(1).all(dim=1)
         step = torch.where(finite[:, None, None], step, torch.zeros_like(step))
@@ -107,12 +137,13 @@ def sample_guided_chunk(
     num_steps: int | None = None,
     max_guidance_norm: float | None = None,
     stats: GuidanceStats | None = None,
+    gradient_fn: GradientFn | None = None,
 ) -> Tensor:
     """Sample one chunk per observation, (B, H, padded_A), in normalised action coordinates."""
     if noise is None:
         noise = backbone.sample_noise(encoded.batch_size, encoded.tokens.device)
     denoise_fn = make_guided_denoise_fn(
-        backbone, encoded, scorer, guidance_weight, num_scored_steps, max_guidance_norm, stats
+        backbone, encoded, scorer, guidance_weight, num_scored_steps, max_guidance_norm, stats, gradient_fn
     )
     with torch.no_grad():
         return euler_integrate(denoise_fn, noise, num_steps or backbone.num_inference_steps)

@@ -1,5 +1,7 @@
 """Guided sampling: exact base reproduction at λ = 0, the direction of guidance, and its edge cases."""
 
+import shutil
+
 import pytest
 import torch
 from torch import nn
@@ -137,3 +139,21 @@ def test_rerank_returns_the_best_candidate(policy, batch):
     assert scores.shape == (4, 5)
     best_scores = TargetScorer(target)(None, None, chunks[:, :10, :4])
     assert torch.allclose(best_scores, scores.max(dim=1).values, atol=1e-5)
+
+
+@pytest.mark.skipif(shutil.which("c++") is None and shutil.which("g++") is None, reason="needs a C++ compiler")
+def test_compiled_guidance_matches_eager_autograd(policy, batch):
+    """`compile_guidance=True` gives the same guided chunk as eager autograd (to float precision)."""
+    noise = torch.randn(4, 50, 32, generator=torch.Generator().manual_seed(5))
+    with torch.inference_mode():  # as lerobot-eval calls it
+        eager = policy.predict_action_chunk(batch, noise=noise.clone())
+        policy.config.compile_guidance = True
+        try:
+            compiled = policy.predict_action_chunk(batch, noise=noise.clone())
+            again = policy.predict_action_chunk(batch, noise=noise.clone())
+        finally:
+            policy.config.compile_guidance = False
+    assert policy._compiled_gradient is not None
+    assert not torch.equal(eager, policy.base.predict_action_chunk(batch, noise=noise.clone()))  # guidance acted
+    torch.testing.assert_close(compiled, eager, rtol=1e-4, atol=1e-5)
+    assert torch.equal(compiled, again)

@@ -18,6 +18,8 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+from lerobot_prefflow.sim import SIM_VERSION
+
 from .presets import Preset
 from .stages import StageResult, run_stage
 
@@ -98,7 +100,8 @@ class Benchmark:
         from lerobot_prefflow.sim.recording import record_demos
 
         p = self.preset
-        inputs = {"task": task, "demos": p.demos, "image_size": p.image_size, "episode_length": p.episode_length}
+        inputs = {"task": task, "demos": p.demos, "image_size": p.image_size, "episode_length": p.episode_length,
+                  "sim_version": SIM_VERSION}
 
         def build(tmp: Path) -> dict:
             summary = record_demos(task, p.demos, tmp / "dataset", repo_id=f"local/demos_{task}",
@@ -114,8 +117,9 @@ class Benchmark:
                   "config": _file_hash(BASE_CONFIG)}
 
         def build(tmp: Path) -> dict:
+            # The cosine schedule decays over the run's own length, whatever the preset's step count.
             ckpt = lerobot_train(tmp, demos.path / "dataset", p.base_steps, p.base_batch,
-                                 [f"--config_path={BASE_CONFIG}"],
+                                 [f"--config_path={BASE_CONFIG}", f"--policy.scheduler_decay_steps={p.base_steps}"],
                                  p.training_seeds[0], "train_base")
             (tmp / "model").symlink_to(ckpt.relative_to(tmp))
             return {"checkpoint": str(ckpt.relative_to(tmp))}

@@ -15,6 +15,9 @@ from lerobot_prefflow.sim.tasks import SPLITS, TASKS
 # the EnvConfig's ``package_name`` is this module, which ``create_envs`` imports to register them.
 GYM_NAMESPACE = "prefflow_insertion"
 DEFAULT_EPISODE_LENGTH = 300  # 10 s at 30 Hz
+# Bumped whenever observations, splits or the expert change, so cached benchmark stages are rebuilt.
+# 2: the port-detector estimate joined the state (13 dims) and datasets carry exact global quantiles.
+SIM_VERSION = 2
 
 
 def gym_id(task: str) -> str:
@@ -35,4 +38,4 @@ def _register() -> None:
 
 _register()
 
-__all__ = ["GYM_NAMESPACE", "DEFAULT_EPISODE_LENGTH", "SPLITS", "TASKS", "gym_id"]
+__all__ = ["GYM_NAMESPACE", "DEFAULT_EPISODE_LENGTH", "SIM_VERSION", "SPLITS", "TASKS", "gym_id"]

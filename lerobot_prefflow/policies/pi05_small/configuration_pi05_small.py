@@ -37,9 +37,9 @@ class PI05SmallConfig(PI05Config):
     vision_num_heads: int = 2
     vision_patch_size: int = 16
 
-    # Initialise the 256 state-bin token embeddings with a smooth code of the bin value (see
-    # `init_state_bin_embeddings`), standing in for the number embeddings real pi05 gets from pretraining.
-    smooth_state_bin_init: bool = True
+    # Initialise the dimension-tagged state tokens with a code of the bin value and of the dimension (see
+    # `init_state_token_embeddings`), standing in for the number embeddings real pi05 gets from pretraining.
+    smooth_state_token_init: bool = True
 
     # Smaller inputs than pi05's 224 px / 200 tokens.
     image_resolution: tuple[int, int] = (64, 64)

@@ -16,29 +16,30 @@ from lerobot.policies.rtc.modeling_rtc import RTCProcessor
 from lerobot.utils.import_utils import require_package
 
 from .configuration_pi05_small import PI05_NUM_HEADS, PI05_NUM_KV_HEADS, PI05SmallConfig
-from .tokenizer import VOCAB_SIZE, state_bin_token_ids
-
-STATE_BINS = 256  # pi05's state discretisation (lerobot/policies/pi05/processor_pi05.py)
-
+from .tokenizer import VOCAB_SIZE, state_token_ids
 
 @torch.no_grad()
-def init_state_bin_embeddings(weight: torch.Tensor, token_ids: list[int], std: float = 0.02) -> None:
-    """Give the state-bin tokens a smooth sinusoidal code of the bin's value, in place.
+def init_state_token_embeddings(weight: torch.Tensor, token_ids: list[list[int]], std: float = 0.02) -> None:
+    """Initialise the ``<s{d}_{b}>`` state tokens (see `tokenizer.py`) in place: value code + dimension code.
 
-    pi05 writes the state as 256 bin tokens. Real pi05 inherits meaningful number embeddings from Gemma's
-    pretraining; a small model trained from scratch on 50 demos sees only a few of the 256 bins per dimension, and
-    independent random rows would not interpolate between them. With this code, neighbouring bins start with
-    neighbouring embeddings and the lowest frequency (a quarter period over [-1, 1]) is monotonic in the value, so
-    a linear read-out of the state exists at initialisation. The rows stay trainable.
+    Real pi05 inherits meaningful number embeddings from pretraining. Here each row starts as a sinusoidal code of
+    the bin's value in [-1, 1] (neighbouring bins get neighbouring embeddings, and the lowest frequency, a quarter
+    period over [-1, 1], is monotonic in the value, so a linear read-out of the state exists at initialisation)
+    plus a fixed random code of the dimension d (so attention can find a dimension by content, not only by
+    position). The rows stay trainable.
     """
     width = weight.shape[1]
+    n_bins = len(token_ids[0])
     n_freq = width // 2
-    value = torch.linspace(-1, 1, len(token_ids), dtype=torch.float64)[:, None]
+    value = torch.linspace(-1, 1, n_bins, dtype=torch.float64)[:, None]
     freq = (math.pi / 2) * 128.0 ** (torch.arange(n_freq, dtype=torch.float64) / max(n_freq - 1, 1))
-    code = torch.zeros(len(token_ids), width, dtype=torch.float64)
-    code[:, 0 : 2 * n_freq : 2] = torch.sin(value * freq)
-    code[:, 1 : 2 * n_freq : 2] = torch.cos(value * freq)
-    weight[token_ids] = (code * std * math.sqrt(2.0)).to(weight.dtype)
+    value_code = torch.zeros(n_bins, width, dtype=torch.float64)
+    value_code[:, 0 : 2 * n_freq : 2] = torch.sin(value * freq)
+    value_code[:, 1 : 2 * n_freq : 2] = torch.cos(value * freq)
+    generator = torch.Generator().manual_seed(0)
+    for d, ids in enumerate(token_ids):
+        dim_code = torch.randn(width, generator=generator, dtype=torch.float64)
+        weight[ids] = ((value_code * math.sqrt(2.0) + dim_code) * std / math.sqrt(2.0)).to(weight.dtype)
 
 
 class SmallPaliGemmaWithExpertModel(PaliGemmaWithExpertModel):
@@ -97,10 +98,8 @@ class SmallPaliGemmaWithExpertModel(PaliGemmaWithExpertModel):
         self.paligemma = PaliGemmaForConditionalGenerationWithPiGemma(config=vlm)
         self.gemma_expert = PiGemmaForCausalLM(config=expert)
         self.gemma_expert.model.embed_tokens = None
-        if config.smooth_state_bin_init:
-            init_state_bin_embeddings(
-                self.paligemma.model.language_model.embed_tokens.weight, state_bin_token_ids(STATE_BINS)
-            )
+        if config.smooth_state_token_init:
+            init_state_token_embeddings(self.paligemma.model.language_model.embed_tokens.weight, state_token_ids())
 
         self.to_bfloat16_for_selected_params(config.dtype)
         self._set_requires_grad()

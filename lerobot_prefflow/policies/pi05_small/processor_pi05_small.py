@@ -23,7 +23,7 @@ from lerobot.processor import (
 )
 
 from .configuration_pi05_small import PI05SmallConfig
-from .tokenizer import build_prompt_tokenizer
+from .tokenizer import build_prompt_tokenizer, tag_state_bins
 
 
 @ProcessorStepRegistry.register(name="pi05_small_tokenizer_processor")
@@ -32,13 +32,17 @@ class LocalPromptTokenizerProcessorStep(TokenizerProcessorStep):
     """LeRobot's `TokenizerProcessorStep` using the built-in prompt tokenizer (see `tokenizer.py`).
 
     The tokenizer is rebuilt from code when the pipeline is reloaded, so a saved `pi05_small` checkpoint needs no
-    tokenizer files and no Hub access.
+    tokenizer files and no Hub access. The state bins of pi05's prompt are tokenised as dimension-tagged tokens.
     """
 
     def __post_init__(self):
         if self.tokenizer is None and self.tokenizer_name is None:
             self.tokenizer = build_prompt_tokenizer()
         super().__post_init__()
+
+    def _tokenize_text(self, text: str | list[str]) -> dict[str, torch.Tensor]:
+        texts = [text] if isinstance(text, str) else list(text)
+        return super()._tokenize_text([tag_state_bins(t) for t in texts])
 
 
 def make_pi05_small_pre_post_processors(
