@@ -44,13 +44,13 @@ PRESETS: dict[str, Preset] = {
     # The paper's protocol (50 demos, 50 takeover episodes, 50 trials per task and method), sized for ≤ 3 h on
     # 2 CPU cores where possible.
     "paper": Preset(
-        name="paper", tasks=("ethernet", "usb", "sata", "charger"), demos=50, base_steps=2000, base_batch=32,
+        name="paper", tasks=("ethernet", "usb", "sata", "charger"), demos=50, base_steps=1500, base_batch=32,
         takeover_episodes=50, failed_rollouts=50, scorer_steps=600, scorer_batch=32, bc_steps=400,
         val_episodes=20, eval_episodes=50, guidance_grid=(0.25, 0.5, 1.0, 2.0, 4.0),
         data_sizes=(0, 10, 20, 30, 40, 50),
     ),
 }
 # Table I of the paper protocol only, on one task: what fits in about an hour on 2 CPU cores.
-PRESETS["main"] = Preset(**{**PRESETS["paper"].to_dict(), "name": "main", "tasks": ("usb",), "base_steps": 3000,
+PRESETS["main"] = Preset(**{**PRESETS["paper"].to_dict(), "name": "main", "tasks": ("usb",),
                             "ablations": False, "data_sizes": (0, 50),
                             "val_episodes": 10})
