@@ -36,16 +36,20 @@ TRAIN_FLAGS = ["--policy.device=cpu", "--policy.push_to_hub=false", "--wandb.ena
 @pytest.fixture(scope="module")
 def sim_base(tmp_path_factory) -> Path:
     from lerobot_prefflow.policies.pi05_small.checkpoint import write_pi05_small_checkpoint
+    from lerobot_prefflow.sim.configuration import ACTION_DIM, STATE_DIM
 
-    return write_pi05_small_checkpoint(tmp_path_factory.mktemp("simbase") / "base", SIM_CAMERAS, 10, 4)
+    return write_pi05_small_checkpoint(tmp_path_factory.mktemp("simbase") / "base", SIM_CAMERAS, STATE_DIM,
+                                       ACTION_DIM)
 
 
 @pytest.fixture(scope="module")
 def trained_scorer(tmp_path_factory, sim_base) -> Path:
     from lerobot_prefflow.data.synthetic import write_synthetic_pairs_dataset
+    from lerobot_prefflow.sim.configuration import ACTION_DIM, STATE_DIM
 
     work = tmp_path_factory.mktemp("train")
-    write_synthetic_pairs_dataset(work / "pairs", camera_keys=tuple(SIM_CAMERAS), episodes=4, frames_per_episode=6)
+    write_synthetic_pairs_dataset(work / "pairs", camera_keys=tuple(SIM_CAMERAS), episodes=4, frames_per_episode=6,
+                                  state_dim=STATE_DIM, action_dim=ACTION_DIM)
     run([str(BIN / "lerobot-train"), "--policy.type=prefflow", f"--policy.base_path={sim_base}",
          "--dataset.repo_id=local/pairs", f"--dataset.root={work / 'pairs'}", f"--output_dir={work / 'out'}",
          "--steps=3", "--save_freq=3", "--batch_size=8", *TRAIN_FLAGS], cwd=work)
