@@ -41,7 +41,7 @@ def compiled_gradient_fn(scorer: PreferenceScorer) -> GradientFn:
 
     Eager autograd runs the scorer's ~25 small ops and their backward one by one; on CPU that dispatch overhead,
     not arithmetic, is most of the guidance cost (see docs/benchmarks.md). Compiling fuses forward and backward.
-    The first call per input shape compiles (about a minute on 2 CPU cores, needs a C++ compiler); the
+    The first call per input shape compiles (20 s on 2 CPU cores, needs a C++ compiler); the
     result matches eager autograd to float precision (tests/test_guidance.py).
     """
     from torch.func import grad
