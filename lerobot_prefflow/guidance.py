@@ -102,7 +102,7 @@ def make_guided_denoise_fn(
         context = scorer.project_context(encoded.tokens.clone())
         precompute = getattr(scorer, "precompute_keys_values", None)
         keys_values = precompute(context) if precompute is not None else None
-    mask = encoded.mask.clone()
+        mask = encoded.mask.clone()  # cloned here, outside inference mode, so no flow step has to clone it
 
     def guided_velocity(x_t: Tensor, t: Tensor) -> Tensor:
         v = backbone.velocity(encoded, x_t, t)  # (B, H, padded_A), frozen

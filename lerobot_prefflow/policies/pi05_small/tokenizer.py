@@ -3,16 +3,15 @@
 pi05 writes its prompt as ``"Task: {task}, State: {b0 b1 ...};\\nAction: "`` where each ``b`` is a state value
 discretised into one of 256 bins (lerobot/policies/pi05/processor_pi05.py). Real pi05 reads those numbers with
 PaliGemma's pretrained number embeddings and learns which position holds which state dimension from a large
-pretraining mix. A small model trained from scratch on 50 demos does neither in a few thousand steps: measured on
-the simulated USB task, a `pi05_small` with plain digit tokens ignored its state (its first action was 20 mm from
-the current tip position after 1,500 steps).
-
-So the state bins are tokenised as *dimension-tagged* tokens: the d-th number after ``"State: "`` becomes
+pretraining mix; a small model trained from scratch on 50 demos has neither. So the state bins are tokenised as *dimension-tagged* tokens: the d-th number after ``"State: "`` becomes
 ``<s{d}_{b}>``, one token per (dimension, bin), whose embedding is initialised with a smooth code of the bin value
 plus a code of the dimension (see `modeling_pi05_small.init_state_token_embeddings`). The prompt text, the state
 discretisation and every model code path stay pi05's; only the tokenizer's split of that text changes. Every
 other run of up to three digits is one token and every other character is its own token. The vocabulary is fixed,
 so two machines always produce the same ids.
+
+Measured on the simulated USB task (docs/results.md §2b): flow-matching loss after 1,500 steps 0.017 with plain
+digit tokens, 0.012 with tagged ones. Neither base reads its state strongly enough to succeed yet.
 """
 
 import re
