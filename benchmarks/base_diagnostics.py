@@ -4,8 +4,8 @@
 
 Prints two tables:
 1. Sensitivity (validation seed 200003, demo split, fixed noise): how far the sampled chunk moves when one state
-   entry is changed, or when the camera images are blacked out. A base that localises the port from the detector
-   estimate must move its last action by about the estimate's change.
+   entry is changed, or when the camera images are blacked out. The state and actions are in the port detector's
+   frame (sim v3), where the demos converge on the origin: near the port the last action should barely move.
 2. Fit on training frames: the one-step clean estimate â0 = x_t − t·v on the straight path from a noise sample to
    the recorded chunk (what the loss trains), and full Euler sampling from the same noise with 1–20 steps, as mean
    |error| in normalised action units over the first 10 steps.
@@ -51,7 +51,8 @@ def sensitivity(policy_path: str) -> None:
     state0 = obs["agent_pos"].copy()
     reference = chunk(state0, obs["pixels"])
     print("| change | first action moves (x, y, z mm) | last action moves (x, y, z mm) |\n|---|---|---|")
-    cases = [("tip x +10 mm", 0, 0.01), ("tip z −30 mm", 2, -0.03), ("port x estimate −20 mm", 10, -0.02)]
+    # The state is in the detector frame (sim v3): a tip x of +2 mm means 2 mm off the detected port.
+    cases = [("tip x +2 mm", 0, 0.002), ("tip y −2 mm", 1, -0.002), ("tip z −10 mm", 2, -0.01)]
     for name, index, delta in cases:
         state = state0.copy()
         state[index] += delta

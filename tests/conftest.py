@@ -15,7 +15,7 @@ import torch  # noqa: E402
 import lerobot_policy_prefflow  # noqa: E402,F401  (registers the plugin as LeRobot's discovery would)
 
 CAMERAS = ["observation.images.wrist", "observation.images.front"]
-STATE_DIM = 13  # the sim's state (lerobot_prefflow.sim.configuration.STATE_DIM)
+STATE_DIM = 10  # the sim's state (lerobot_prefflow.sim.configuration.STATE_DIM)
 ACTION_DIM = 4
 
 

@@ -36,7 +36,7 @@ def test_observation_action_info_contract():
         assert set(obs["pixels"]) == {"wrist", "front", "side"}
         for img in obs["pixels"].values():
             assert img.shape == (64, 64, 3) and img.dtype == np.uint8
-        assert obs["agent_pos"].shape == (13,) and obs["agent_pos"].dtype == np.float32
+        assert obs["agent_pos"].shape == (10,) and obs["agent_pos"].dtype == np.float32
         assert INFO_KEYS <= set(info) and info["is_success"] is False
         assert env.action_space.shape == (4,)
         assert env._max_episode_steps == sim.DEFAULT_EPISODE_LENGTH
@@ -65,14 +65,30 @@ def test_image_size_is_configurable():
 def test_action_is_rate_limited_and_clipped():
     env = PrefFlowInsertionEnv(task="usb", observation_type="agent_pos")
     env.reset(seed=0)
-    before = env.target
-    env.step(np.array([1.0, -1.0, 1.0, 3.0]))
-    delta = env.target - before
+    far = env.to_action([1.0, -1.0, 1.0, 3.0])  # a world target far outside the workspace
+    before = env.world_target
+    env.step(far)
+    delta = env.world_target - before
     assert np.allclose(np.abs(delta[:2]), MAX_STEP_POS) and np.isclose(abs(delta[2]), MAX_STEP_Z)
     assert np.isclose(abs(delta[3]), MAX_STEP_YAW)
     for _ in range(80):
-        env.step(np.array([1.0, -1.0, 1.0, 3.0]))
-    assert env.target[0] == pytest.approx(0.07) and env.target[1] == pytest.approx(-0.07)
+        env.step(far)
+    assert env.world_target[0] == pytest.approx(0.07) and env.world_target[1] == pytest.approx(-0.07)
+
+
+def test_actions_and_state_are_in_the_detector_frame():
+    env = PrefFlowInsertionEnv(task="usb", split="deploy", observation_type="agent_pos")
+    obs, _ = env.reset(seed=3)
+    est = env.port_estimate
+    # The state's pose is the tip relative to the detected port; the frame's origin at depth is the seated pose.
+    assert np.allclose(obs["agent_pos"][:4], env.to_action(np.r_[env.tip_pos, env.tip_yaw]), atol=1e-6)
+    assert np.allclose(env.to_action(np.r_[est[:2], 0.01, est[2]]), [0, 0, 0.01, 0], atol=1e-12)
+    for _ in range(40):  # command the frame's origin at hover height: the tip goes to the *estimated* port
+        obs, *_ = env.step(np.array([0.0, 0.0, 0.01, 0.0]))
+    assert np.allclose(env.tip_pos[:2], est[:2], atol=2e-5) and abs(env.tip_yaw - est[2]) < 1e-3
+    assert np.abs(obs["agent_pos"][:2]).max() < 2e-5
+    # ...which at deploy is off the true port by the detector's bias.
+    assert env.port_errors()["lateral_err"] > 0.2e-3
 
 
 @pytest.mark.parametrize("task", TASKS)
@@ -105,7 +121,7 @@ def test_expert_recovers_from_jammed_and_misaligned_states(task, state_envs):
             start = [px, py, 0.0005, pyaw + rng.choice([-1, 1]) * 3 * spec.yaw_limit]
         env.reset(seed=1000 + k, options={"start": start})
         for _ in range(10):  # a policy keeps pushing: the peg is jammed
-            _, _, term, _, info = env.step(np.array(start) - [0, 0, 0.004, 0])
+            _, _, term, _, info = env.step(base.to_action(np.array(start) - [0, 0, 0.004, 0]))
         assert not term and not info["is_success"]
         assert info["insertion_depth"] < 0.001
         expert = ScriptedExpert(spec, seed=k)
@@ -128,7 +144,7 @@ def test_blocked_or_misaligned_peg_is_never_success(task, state_envs):
         start = np.array([px + offset, py, 0.003, pyaw + yaw])
         env.reset(seed=7, options={"start": start})
         for i in range(60):  # push straight down, as hard as the actuators allow
-            _, _, term, _, info = env.step(np.array([start[0], start[1], -0.02, start[3]]))
+            _, _, term, _, info = env.step(base.to_action([start[0], start[1], -0.02, start[3]]))
             assert not term and not info["is_success"]
         assert info["insertion_depth"] < 0.0005  # sitting on the board top
         assert base.wrist_force()[2] > 10.0  # and pressing on it
@@ -181,7 +197,7 @@ def test_reset_uses_only_the_seed():
 
 
 def test_port_detector_is_unbiased_at_demo_and_biased_at_deploy():
-    """The state's port estimate: same port poses on both splits, a calibrated detector only at ``demo``."""
+    """The detector (the state's frame): same port poses on both splits, a calibrated detector only at ``demo``."""
     demo = PrefFlowInsertionEnv(task="usb", observation_type="agent_pos")
     deploy = PrefFlowInsertionEnv(task="usb", split="deploy", observation_type="agent_pos")
     errors = {}
@@ -189,7 +205,8 @@ def test_port_detector_is_unbiased_at_demo_and_biased_at_deploy():
         rows = []
         for s in range(300):
             obs, _ = env.reset(seed=s)
-            assert np.allclose(obs["agent_pos"][10:], env.port_estimate, atol=1e-6)
+            tip_in_frame = env.to_action(np.r_[env.tip_pos, env.tip_yaw])  # the state is relative to the estimate
+            assert np.allclose(obs["agent_pos"][:4], tip_in_frame, atol=1e-6)
             assert np.abs(env.port_pose[:2]).max() <= 0.015
             rows.append(env.port_estimate - env.port_pose)
         errors[name] = np.array(rows)
@@ -243,7 +260,7 @@ def test_env_config_features_and_vector_env():
     cfg = PrefFlowInsertionEnvConfig(task="ethernet", episode_length=20, split="deploy")
     assert cfg.type == "prefflow_insertion" and cfg.gym_id == "prefflow_insertion/ethernet"
     pf = env_to_policy_features(cfg)
-    assert pf["observation.state"].shape == (13,) and pf["action"].shape == (4,)
+    assert pf["observation.state"].shape == (10,) and pf["action"].shape == (4,)
     assert {k: v.shape for k, v in pf.items() if k.startswith("observation.images")} == {
         f"observation.images.{c}": (3, 64, 64) for c in ("wrist", "front", "side")
     }
@@ -254,7 +271,7 @@ def test_env_config_features_and_vector_env():
         assert list(vec.call("task_description")) == ["insert the ethernet cable into the port"] * 2
         batch = preprocess_observation(obs)
         assert batch["observation.images.front"].shape == (2, 3, 64, 64)
-        assert batch["observation.state"].shape == (2, 13)
+        assert batch["observation.state"].shape == (2, 10)
         _, _, _, _, info = vec.step(np.stack([vec.envs[i].unwrapped.target for i in range(2)]))
         assert info["is_success"].shape == (2,)
         assert vec.envs[0].unwrapped.split == "deploy"

@@ -1,14 +1,20 @@
 """``PrefFlowInsertionEnv``: a MuJoCo precision-insertion gymnasium env (one connector task per instance).
 
-Observation: ``{"pixels": {"wrist", "front", "side"}: (H, W, 3) uint8, "agent_pos": (13,) float32}`` where
-``agent_pos = [tip x, y, z, yaw, tip vx, vy, vz, wrist fx, fy, fz, port x, y, yaw estimate]`` (metres, rad, m/s,
-newtons; the force is the contact load carried by the wrist, in the world frame, so pressing down on the board
-gives fz > 0; the port estimate is the cell's port detector, see :class:`~lerobot_prefflow.sim.tasks.SplitSpec`).
-Action: ``[x, y, z, yaw]``, an absolute target for the peg tip. The env limits the change per step to
-``MAX_STEP_POS`` (x, y) / ``MAX_STEP_Z`` / ``MAX_STEP_YAW`` relative to the previous target and clips to the workspace.
-``info`` (reset and every step): ``is_success``, ``insertion_depth`` (m the tip is below the board top),
-``lateral_err`` (m, tip to port centre), ``yaw_err`` (rad, wrapped by the connector's symmetry), and
-``misalignment`` (m, see :func:`lerobot_prefflow.sim.tasks.misalignment`).
+The cell's controller is registered to its port detector (a fixed camera's estimate of the port pose,
+:class:`~lerobot_prefflow.sim.tasks.SplitSpec`): actions and the tip state are expressed in the detector's port
+frame (:func:`~lerobot_prefflow.sim.tasks.world_to_frame`), so "tip at the frame origin, yaw 0" is where the
+detector says the seated pose is, and a biased detector moves every policy's targets with it.
+
+Observation: ``{"pixels": {"wrist", "front", "side"}: (H, W, 3) uint8, "agent_pos": (10,) float32}`` where
+``agent_pos = [tip x, y, z, yaw, tip vx, vy, vz, wrist fx, fy, fz]``: tip pose, velocity and force in the detector
+frame (metres, rad, m/s, newtons; the force is the contact load carried by the wrist, so pressing down on the board
+gives fz > 0). The estimate itself is not in the state: in this frame it only identifies the episode, and a small
+base trained on 50 demos memorised episodes by it instead of reading its own pose (docs/results.md §2c).
+Action: ``[x, y, z, yaw]``, an absolute target for the peg tip in the detector frame. The env limits the change
+per step to ``MAX_STEP_POS`` (x, y) / ``MAX_STEP_Z`` / ``MAX_STEP_YAW`` relative to the previous target and clips to
+the workspace (world frame). ``info`` (reset and every step): ``is_success``, ``insertion_depth`` (m the tip is
+below the board top), ``lateral_err`` (m, tip to the true port centre), ``yaw_err`` (rad, wrapped by the
+connector's symmetry), and ``misalignment`` (m, see :func:`lerobot_prefflow.sim.tasks.misalignment`).
 Success = seated (depth >= port depth - 1.5 mm) while aligned within the clearance (+0.15 mm slack);
 the episode terminates on success. A jammed peg sits at depth <= 0 and so never counts.
 """
@@ -29,7 +35,16 @@ import numpy as np  # noqa: E402
 from gymnasium import spaces  # noqa: E402
 
 from lerobot_prefflow.sim import scene  # noqa: E402
-from lerobot_prefflow.sim.tasks import STATE_NAMES, get_split, get_task, misalignment, wrap_angle  # noqa: E402
+from lerobot_prefflow.sim.tasks import (  # noqa: E402
+    STATE_NAMES,
+    frame_to_world,
+    get_split,
+    get_task,
+    misalignment,
+    rotate_into_frame,
+    world_to_frame,
+    wrap_angle,
+)
 
 MAX_STEP_POS = 0.01  # m per control step in x and y (0.3 m/s)
 MAX_STEP_Z = 0.002  # m per control step in z (6 cm/s). Faster descents let the soft contact "capture" a peg
@@ -110,8 +125,12 @@ class PrefFlowInsertionEnv(gym.Env):
                 {c: spaces.Box(0, 255, shape=(h, w, 3), dtype=np.uint8) for c in self.cameras}
             )
         self.observation_space = spaces.Dict(obs_spaces)
+        # Targets are relative to the detected port; the world workspace clip applies after the frame change.
+        span = np.array([0.1, 0.1, 0.0, 1.3])
         self.action_space = spaces.Box(
-            low=self._ctrl_lo.astype(np.float32), high=self._ctrl_hi.astype(np.float32), dtype=np.float32
+            low=np.where(span > 0, -span, self._ctrl_lo).astype(np.float32),
+            high=np.where(span > 0, span, self._ctrl_hi).astype(np.float32),
+            dtype=np.float32,
         )
 
     # ------------------------------------------------------------------ state
@@ -125,8 +144,17 @@ class PrefFlowInsertionEnv(gym.Env):
 
     @property
     def target(self) -> np.ndarray:
-        """The target the actuators currently track (after rate limiting and clipping)."""
+        """The target the actuators currently track (after rate limiting and clipping), as an action: in the
+        detector frame. ``world_target`` is the same target in the world."""
+        return world_to_frame(self._target, self.port_estimate)
+
+    @property
+    def world_target(self) -> np.ndarray:
         return self._target.copy()
+
+    def to_action(self, world_pose) -> np.ndarray:
+        """The action that targets ``world_pose = [x, y, z, yaw]`` (world frame) in this episode."""
+        return world_to_frame(world_pose, self.port_estimate)
 
     def wrist_force(self) -> np.ndarray:
         """Contact load on the wrist in the world frame (fz > 0 when pressing down on the board)."""
@@ -163,7 +191,7 @@ class PrefFlowInsertionEnv(gym.Env):
             "wrist_force": self.wrist_force(),
             "port_pose": self.port_pose.copy(),
             "port_estimate": self.port_estimate.copy(),
-            "target": self.target,
+            "target": self.target,  # detector frame, like actions
             "is_success": self._is_success(err),
         }
 
@@ -201,8 +229,11 @@ class PrefFlowInsertionEnv(gym.Env):
         return self.render_camera("front")
 
     def _obs(self) -> dict:
-        force = self.wrist_force()
-        state = np.concatenate([self.data.qpos[:4], self.data.qvel[:3], force, self.port_estimate]).astype(np.float32)
+        frame = self.port_estimate
+        pose = world_to_frame(self.data.qpos[:4], frame)
+        vel = rotate_into_frame(self.data.qvel[:3], frame)
+        force = rotate_into_frame(self.wrist_force(), frame)
+        state = np.concatenate([pose, vel, force]).astype(np.float32)
         obs = {"agent_pos": state}
         if self.observation_type == "pixels_agent_pos":
             obs["pixels"] = {c: self.render_camera(c) for c in self.cameras}
@@ -221,8 +252,8 @@ class PrefFlowInsertionEnv(gym.Env):
         s = sp.start_xy_range
         start = np.array(
             [
-                rng.uniform(-s, s),
-                rng.uniform(-s, s),
+                self.port_pose[0] + rng.uniform(-s, s),
+                self.port_pose[1] + rng.uniform(-s, s),
                 rng.uniform(*sp.start_z_range),
                 self.port_pose[2] + rng.uniform(-1, 1) * sp.start_yaw_range,
             ]
@@ -231,7 +262,7 @@ class PrefFlowInsertionEnv(gym.Env):
         noise_xy, noise_yaw = sp.port_estimate_noise
         error = rng.normal(size=3) * np.array([noise_xy, noise_xy, noise_yaw])
         self.port_estimate = self.port_pose + np.asarray(sp.port_estimate_bias) + error
-        if options and "start" in options:  # explicit start pose (tests, takeovers from chosen states)
+        if options and "start" in options:  # explicit world start pose (tests, takeovers from chosen states)
             start = np.asarray(options["start"], dtype=float)
         start = np.clip(start, self._ctrl_lo, self._ctrl_hi)
         self.data.qpos[:4] = start
@@ -246,7 +277,8 @@ class PrefFlowInsertionEnv(gym.Env):
         if action.shape != (4,):
             raise ValueError(f"action must have 4 values [x, y, z, yaw], got shape {action.shape}")
         if not np.all(np.isfinite(action)):
-            action = self._target.copy()
+            action = self.target
+        action = frame_to_world(action, self.port_estimate)
         lim = np.array([MAX_STEP_POS, MAX_STEP_POS, MAX_STEP_Z, MAX_STEP_YAW])
         target = np.clip(action, self._target - lim, self._target + lim)
         target = np.clip(target, self._ctrl_lo, self._ctrl_hi)

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from lerobot_prefflow.sim.tasks import TaskSpec, misalignment, wrap_angle
+from lerobot_prefflow.sim.tasks import TaskSpec, misalignment, world_to_frame, wrap_angle
 
 HOVER = 0.015  # tip height above the board for the align phase
 PRE_INSERT = 0.002  # height at which descend hands over to insert
@@ -44,7 +44,12 @@ class ExpertParams:
 
 
 class ScriptedExpert:
-    """``act(state) -> [x, y, z, yaw]`` from ``env.unwrapped.privileged_state()``; call ``reset``/``takeover`` first."""
+    """``act(state) -> [x, y, z, yaw]`` from ``env.unwrapped.privileged_state()``; call ``reset``/``takeover`` first.
+
+    It plans in the world from what it sees (the true port pose through its own perception noise, not the cell's
+    detector) and returns the action in the detector frame the env's controller expects, so a human's corrections
+    undo the detector's error.
+    """
 
     def __init__(self, spec: TaskSpec, seed: int | None = None, params: ExpertParams | None = None, fps: int = 30):
         self.spec = spec
@@ -174,7 +179,7 @@ class ScriptedExpert:
 
         sigma = p.action_noise_fine if fine else p.action_noise_free
         noise = np.concatenate([self.rng.normal(scale=sigma, size=3), [self.rng.normal(scale=sigma * 5)]])
-        return (self.cmd + noise).astype(np.float32)
+        return world_to_frame(self.cmd + noise, state["port_estimate"]).astype(np.float32)
 
     def _jammed(self, state: dict) -> bool:
         """Pushing down (command well below the tip) with no depth progress over the last few steps."""

@@ -15,10 +15,13 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
+import numpy as np
+
 TASKS = ("ethernet", "usb", "sata", "charger")
 SPLITS = ("demo", "deploy")
-# The env's state vector (``agent_pos`` / ``observation.state``) and action, by name.
-STATE_NAMES = ("x", "y", "z", "yaw", "vx", "vy", "vz", "fx", "fy", "fz", "port_x", "port_y", "port_yaw")
+# The env's state vector (``agent_pos`` / ``observation.state``) and action, by name, all in the port detector's
+# frame (see :func:`world_to_frame`).
+STATE_NAMES = ("x", "y", "z", "yaw", "vx", "vy", "vz", "fx", "fy", "fz")
 ACTION_NAMES = ("x", "y", "z", "yaw")
 
 
@@ -122,20 +125,22 @@ TASK_SPECS: dict[str, TaskSpec] = {
 
 @dataclass(frozen=True)
 class SplitSpec:
-    """Episode distribution. ``demo`` is the narrow nominal one the demos come from; ``deploy`` is shifted.
+    """Episode distribution. ``demo`` is the nominal one the demos come from; ``deploy`` is the same cell later.
 
-    Every split also models the port detector a real cell uses to find the port (a fixed camera's fiducial
-    estimate): the state carries ``port pose + bias + per-episode error``. At ``demo`` the detector was just
-    calibrated (no bias, tens of microns of error). ``deploy`` is the same cell weeks later: the front camera has
-    moved by a few millimetres, which biases the detector by a fraction of a millimetre and a fraction of a degree,
-    and the lighting has changed. The port poses, start poses and clearance do not change, so a policy that
-    learned "go where the detector says" fails only locally, at the port, as the paper's pi05 does.
+    Every split models the port detector a real cell uses to find the port (a fixed camera's fiducial estimate,
+    ``port pose + bias + per-episode error``), and the controller works in the detector's frame. At ``demo`` the
+    detector was just calibrated (no bias, tens of microns of error). ``deploy`` is the same cell weeks later: the
+    detector's camera has been bumped, which biases it by about one clearance, and it is noisier. The policy's
+    cameras, the lighting, the port and start poses and the clearance do not change, so a policy that learned the
+    demos fails only locally, at the port, as the paper's pi05 does. (The visual fields below remain for
+    experiments with a visual shift; the committed splits do not use them.)
     """
 
     name: str
     port_xy_range: float  # port centre ~ U(-r, r)^2 around the board centre
     port_yaw_range: float  # port yaw ~ U(-r, r)
-    start_xy_range: float  # EE start ~ U(-r, r)^2
+    start_xy_range: float  # EE start ~ port centre + U(-r, r)^2: the cell's coarse approach has already brought the
+    #                        peg over the port, so an episode is the fine, local part of the insertion
     start_z_range: tuple[float, float]  # EE start height above the board top
     start_yaw_range: float
     # Port detector: estimate = true pose + bias + N(0, noise) drawn once per episode. World frame, (m, m, rad).
@@ -154,24 +159,24 @@ SPLIT_SPECS: dict[str, SplitSpec] = {
         name="demo",
         port_xy_range=0.015,
         port_yaw_range=math.radians(5.0),
-        start_xy_range=0.03,
-        start_z_range=(0.05, 0.08),
+        start_xy_range=0.005,
+        start_z_range=(0.015, 0.025),
         start_yaw_range=math.radians(6.0),
     ),
     "deploy": SplitSpec(
         name="deploy",
         port_xy_range=0.015,
         port_yaw_range=math.radians(5.0),
-        start_xy_range=0.03,
-        start_z_range=(0.05, 0.08),
+        start_xy_range=0.005,
+        start_z_range=(0.015, 0.025),
         start_yaw_range=math.radians(6.0),
-        port_estimate_bias=(0.35e-3, -0.25e-3, math.radians(0.5)),
+        # Calibrated so that the committed sim base succeeds in 55-75 % of validation episodes
+        # (benchmarks/calibrate_deploy_bias.py; docs/results.md §2c): 21/30 with this bias, 14/16 with
+        # (0.35 mm, -0.25 mm, 0.5°), 8/20 with 1.5x that.
+        port_estimate_bias=(0.44e-3, -0.31e-3, math.radians(0.62)),
         port_estimate_noise=(0.15e-3, math.radians(0.3)),
-        front_cam_offset=(0.010, 0.0, -0.006),
-        front_target_offset=(0.006, 0.004, 0.0),
-        light_dir=(0.4, 0.2, -1.0),
-        light_diffuse=0.55,
-        board_rgba=(0.58, 0.60, 0.66, 1.0),
+        # The policy's cameras and lighting are the demo cell's: with the earlier deploy lighting and board colour
+        # the base fell to 4/16 without any detector bias, a global failure no local correction could fix.
     ),
 }
 
@@ -201,3 +206,31 @@ def misalignment(spec: TaskSpec, ex: float, ey: float, yaw_err: float) -> float:
     """
     th = abs(yaw_err)
     return max(abs(ex) + th * spec.y_max, abs(ey) + th * spec.x_max)
+
+
+def world_to_frame(pose, frame) -> np.ndarray:
+    """A tip pose ``[x, y, z, yaw]`` from the world into ``frame = (x, y, yaw)`` (the port detector's estimate).
+
+    The cell's controller is registered to the detected port, as in a real insertion cell: actions and the tip
+    pose in the state are targets relative to where the detector says the port is, so a policy that learned the
+    demos goes to the detector's port and inherits its error.
+    """
+    pose = np.asarray(pose, dtype=float)
+    c, s = math.cos(frame[2]), math.sin(frame[2])
+    dx, dy = pose[0] - frame[0], pose[1] - frame[1]
+    return np.array([c * dx + s * dy, -s * dx + c * dy, pose[2], pose[3] - frame[2]])
+
+
+def frame_to_world(pose, frame) -> np.ndarray:
+    """The inverse of :func:`world_to_frame`."""
+    pose = np.asarray(pose, dtype=float)
+    c, s = math.cos(frame[2]), math.sin(frame[2])
+    return np.array([frame[0] + c * pose[0] - s * pose[1], frame[1] + s * pose[0] + c * pose[1], pose[2],
+                     pose[3] + frame[2]])
+
+
+def rotate_into_frame(vec, frame) -> np.ndarray:
+    """A world vector (velocity, force) with its x, y rotated into ``frame``."""
+    vec = np.asarray(vec, dtype=float)
+    c, s = math.cos(frame[2]), math.sin(frame[2])
+    return np.array([c * vec[0] + s * vec[1], -s * vec[0] + c * vec[1], vec[2]])

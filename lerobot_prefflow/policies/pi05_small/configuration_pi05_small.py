@@ -40,6 +40,10 @@ class PI05SmallConfig(PI05Config):
     # Initialise the dimension-tagged state tokens with a code of the bin value and of the dimension (see
     # `init_state_token_embeddings`), standing in for the number embeddings real pi05 gets from pretraining.
     smooth_state_token_init: bool = True
+    # Probability, per training sample, that every camera is masked out through pi05's own missing-camera path
+    # (-1 images, mask False). A small base trained from scratch on a few demos otherwise steers by its images
+    # alone and ignores the state tokens (docs/results.md §2b); inference always sees every camera.
+    camera_dropout: float = 0.0
 
     # Smaller inputs than pi05's 224 px / 200 tokens.
     image_resolution: tuple[int, int] = (64, 64)
@@ -58,6 +62,8 @@ class PI05SmallConfig(PI05Config):
                      "vision_patch_size", "tokenizer_max_length"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"pi05_small: `{name}` must be positive, got {getattr(self, name)}.")
+        if not 0.0 <= self.camera_dropout < 1.0:
+            raise ValueError(f"pi05_small: `camera_dropout` must be in [0, 1), got {self.camera_dropout}.")
         if self.vision_width % self.vision_num_heads:
             raise ValueError(
                 f"pi05_small: `vision_width` ({self.vision_width}) must be divisible by `vision_num_heads` "

@@ -144,3 +144,14 @@ class PI05SmallPolicy(PI05Policy):
             self.model.gradient_checkpointing_enable()
         self.model.to(config.device)
         self.reset()
+
+    def _preprocess_images(self, batch: dict[str, torch.Tensor]) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
+        """pi05's preprocessing, then (training only) camera dropout: drop every camera of a sample at once."""
+        images, img_masks = super()._preprocess_images(batch)
+        p = self.config.camera_dropout
+        if not (self.training and p > 0.0):
+            return images, img_masks
+        keep = torch.rand(img_masks[0].shape[0], device=img_masks[0].device) >= p
+        images = [torch.where(keep[:, None, None, None], img, torch.full_like(img, -1.0)) for img in images]
+        return images, [mask & keep for mask in img_masks]
+
