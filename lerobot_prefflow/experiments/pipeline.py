@@ -15,7 +15,7 @@ import os
 import subprocess
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 from lerobot_prefflow.sim import SIM_VERSION
@@ -131,13 +131,21 @@ class Benchmark:
                   max_takeovers: int | None = None, seed_offset: int = 0, require_takeover: bool = True
                   ) -> StageResult:
         from lerobot_prefflow.sim.recording import make_env
-        from lerobot_prefflow.sim.takeovers import GateConfig, LeRobotPolicyAdapter, env_config_for, record_takeovers
+        from lerobot_prefflow.sim.takeovers import (
+            CORRECTION_EXPERT_PARAMS,
+            GateConfig,
+            LeRobotPolicyAdapter,
+            env_config_for,
+            record_takeovers,
+        )
 
         p = self.preset
         n = n_episodes or p.takeover_episodes
         inputs = {"base": base.key, "episodes": n, "max_takeovers": max_takeovers, "seed_offset": seed_offset,
                   "require_takeover": require_takeover, "drift_after": p.gate_drift_after,
                   "image_size": p.image_size, "episode_length": p.episode_length}
+        if max_takeovers != 0:  # the correcting human's behaviour is part of what the episodes record
+            inputs["correction_expert"] = asdict(CORRECTION_EXPERT_PARAMS)
 
         def build(tmp: Path) -> dict:
             env = make_env(task, "deploy", p.image_size, p.episode_length)

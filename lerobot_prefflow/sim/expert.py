@@ -41,6 +41,8 @@ class ExpertParams:
     jam_window: int = 8  # control steps without depth progress while pushing = jammed
     max_recoveries: int = 20
     dwell_steps: int = 0  # steps to hold still once aligned at hover before descending (a correcting human re-checks)
+    hover: float = HOVER  # height of the approach / align phases
+    lift: float = LIFT  # height to lift to when the peg sits misaligned on the board
 
 
 class ScriptedExpert:
@@ -135,20 +137,20 @@ class ScriptedExpert:
         fine = False
 
         if self.phase == "lift":
-            goal = np.array([state["tip_pos"][0], state["tip_pos"][1], LIFT + 0.001, self.cmd[3]])
+            goal = np.array([state["tip_pos"][0], state["tip_pos"][1], p.lift + 0.001, self.cmd[3]])
             self._move(goal, p.v_descend * 1.5, p.w_yaw)
-            if height >= LIFT:
+            if height >= p.lift:
                 self.phase = "approach"
                 self._new_segment()
         if self.phase == "approach":
-            goal = np.array([ex_, ey_, max(HOVER, min(height, HOVER)), yaw_goal])
+            goal = np.array([ex_, ey_, p.hover, yaw_goal])
             self._move(goal, p.v_free, p.w_yaw)
             if np.linalg.norm(goal[:3] - self.cmd[:3]) < 0.001 and abs(goal[3] - self.cmd[3]) < 0.01:
                 self.phase = "align"
                 self._new_segment()
         if self.phase == "align":
             fine = True
-            goal = np.array([ex_, ey_, min(HOVER, max(height, PRE_INSERT + 0.003)), yaw_goal])
+            goal = np.array([ex_, ey_, min(p.hover, max(height, PRE_INSERT + 0.003)), yaw_goal])
             self._move(goal, p.v_descend, p.w_yaw)
             speed = float(np.linalg.norm(state["tip_vel"]))
             if mis < 0.3 * spec.clearance and speed < 0.01:

@@ -60,8 +60,11 @@ class GateConfig:
     max_takeovers: int = 6
 
 
-# A correcting human is more careful than a demonstrating one: slower moves, same precision.
-CORRECTION_EXPERT_PARAMS = ExpertParams(v_free=0.05, v_descend=0.02, v_insert=0.015, w_yaw=0.6, dwell_steps=10)
+# A correcting human is more careful than a demonstrating one: slower moves, same precision. And local: they
+# nudge the peg over the port a few millimetres up rather than pulling back to the demo's 15 mm hover, so the
+# correction differs from the robot's chunk where the robot was wrong (where, not whether, to go down).
+CORRECTION_EXPERT_PARAMS = ExpertParams(v_free=0.05, v_descend=0.02, v_insert=0.015, w_yaw=0.6, dwell_steps=10,
+                                        hover=0.004, lift=0.003)
 
 
 class TakeoverGate:
