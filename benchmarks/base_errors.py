@@ -9,31 +9,20 @@ globally (centimetres off).
 from __future__ import annotations
 
 import argparse
-import os
 
-os.environ.setdefault("HF_HUB_OFFLINE", "1")
-os.environ.setdefault("MUJOCO_GL", "egl")
-
-import numpy as np  # noqa: E402
-
-import lerobot_policy_prefflow  # noqa: E402,F401
+import numpy as np
+from common import add_sim_policy_args, open_sim_policy
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--policy.path", dest="policy_path", required=True)
-    parser.add_argument("--task", default="usb")
-    parser.add_argument("--split", default="demo", choices=["demo", "deploy"])
-    parser.add_argument("--episodes", type=int, default=6)
-    parser.add_argument("--episode-length", type=int, default=300)
+    add_sim_policy_args(parser, split="demo", episodes=6)
     args = parser.parse_args()
 
-    from lerobot_prefflow.sim.recording import make_env
     from lerobot_prefflow.sim.seeds import episode_seeds
-    from lerobot_prefflow.sim.takeovers import GateConfig, LeRobotPolicyAdapter, env_config_for, run_takeover_episode
+    from lerobot_prefflow.sim.takeovers import GateConfig, run_takeover_episode
 
-    env = make_env(args.task, args.split, 64, args.episode_length)
-    policy = LeRobotPolicyAdapter(args.policy_path, env_config_for(args.task, args.split, 64, args.episode_length))
+    env, policy = open_sim_policy(args)
     print("| seed | success | lateral mm | yaw ° | depth mm | misalignment mm |\n|---|---|---|---|---|---|")
     for seed in episode_seeds("validation", args.episodes):
         stats = run_takeover_episode(env, policy, seed, GateConfig(max_takeovers=0))

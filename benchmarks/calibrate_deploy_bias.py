@@ -15,39 +15,28 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import os
 
-os.environ.setdefault("HF_HUB_OFFLINE", "1")
-os.environ.setdefault("MUJOCO_GL", "egl")
-
-import numpy as np  # noqa: E402
-
-import lerobot_policy_prefflow  # noqa: E402,F401
+import numpy as np
+from common import add_sim_policy_args, open_sim_policy
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--policy.path", dest="policy_path", required=True)
-    parser.add_argument("--task", default="usb")
-    parser.add_argument("--split", default="deploy", choices=["demo", "deploy"])
+    add_sim_policy_args(parser, split="deploy", episodes=20)
     parser.add_argument("--scales", type=float, nargs="+", default=[0.0, 1.0, 1.5, 2.0],
                         help="multiples of the split's committed detector bias (default: 0 1 1.5 2)")
-    parser.add_argument("--episodes", type=int, default=20, help="validation episodes per scale (default: 20)")
-    parser.add_argument("--episode-length", type=int, default=300)
     parser.add_argument("--json", default=None, help="also write the table here")
     args = parser.parse_args()
 
     from tqdm import tqdm
 
     from lerobot_prefflow.experiments.stats import wilson_interval
-    from lerobot_prefflow.sim.recording import make_env
     from lerobot_prefflow.sim.seeds import episode_seeds
-    from lerobot_prefflow.sim.takeovers import GateConfig, LeRobotPolicyAdapter, env_config_for, run_takeover_episode
+    from lerobot_prefflow.sim.takeovers import GateConfig, run_takeover_episode
 
-    env = make_env(args.task, args.split, 64, args.episode_length)
+    env, policy = open_sim_policy(args)
     base = env.unwrapped
     committed = dataclasses.replace(base.split_spec)
-    policy = LeRobotPolicyAdapter(args.policy_path, env_config_for(args.task, args.split, 64, args.episode_length))
     rows = []
     for scale in args.scales:
         bias = tuple(scale * b for b in committed.port_estimate_bias)

@@ -10,6 +10,7 @@ import time
 from pathlib import Path
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
+os.environ.setdefault("MUJOCO_GL", "egl")
 
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
@@ -75,3 +76,22 @@ def print_table(title: str, header: list[str], rows: list[list]) -> None:
     print("|" + "---|" * len(header))
     for row in rows:
         print("| " + " | ".join(f"{x:.2f}" if isinstance(x, float) else str(x) for x in row) + " |")
+
+
+def add_sim_policy_args(parser, split: str, episodes: int) -> None:
+    """The arguments of the scripts that roll a frozen LeRobot policy out in the simulated insertion env."""
+    parser.add_argument("--policy.path", dest="policy_path", required=True)
+    parser.add_argument("--task", default="usb")
+    parser.add_argument("--split", default=split, choices=["demo", "deploy"])
+    parser.add_argument("--episodes", type=int, default=episodes, help=f"validation episodes (default: {episodes})")
+    parser.add_argument("--episode-length", type=int, default=300)
+
+
+def open_sim_policy(args):
+    """(env, policy) for `add_sim_policy_args`' arguments: the policy runs as lerobot-eval runs it."""
+    from lerobot_prefflow.sim.recording import make_env
+    from lerobot_prefflow.sim.takeovers import LeRobotPolicyAdapter, env_config_for
+
+    env = make_env(args.task, args.split, 64, args.episode_length)
+    policy = LeRobotPolicyAdapter(args.policy_path, env_config_for(args.task, args.split, 64, args.episode_length))
+    return env, policy

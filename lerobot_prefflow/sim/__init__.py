@@ -17,8 +17,8 @@ GYM_NAMESPACE = "prefflow_insertion"
 DEFAULT_EPISODE_LENGTH = 300  # 10 s at 30 Hz
 # Bumped whenever observations, splits or the expert change, so cached benchmark stages are rebuilt.
 # 2: the port-detector estimate joined the state (13 dims) and datasets carry exact global quantiles.
-# 3: actions and the tip state are in the detector's port frame (10 dims again); the EE starts within 2 cm of the
-#    port.
+# 3: actions and the tip state are in the detector's port frame (10 dims again); episodes start over the port
+#    (±5 mm, 15-25 mm up); the deploy split changes only the detector; takeover corrections stay local.
 SIM_VERSION = 3
 
 

@@ -125,13 +125,9 @@ class PrefFlowInsertionEnv(gym.Env):
                 {c: spaces.Box(0, 255, shape=(h, w, 3), dtype=np.uint8) for c in self.cameras}
             )
         self.observation_space = spaces.Dict(obs_spaces)
-        # Targets are relative to the detected port; the world workspace clip applies after the frame change.
-        span = np.array([0.1, 0.1, 0.0, 1.3])
-        self.action_space = spaces.Box(
-            low=np.where(span > 0, -span, self._ctrl_lo).astype(np.float32),
-            high=np.where(span > 0, span, self._ctrl_hi).astype(np.float32),
-            dtype=np.float32,
-        )
+        # Targets are relative to the detected port (z is not); the world workspace clip applies after the frame change.
+        lo, hi = [-0.1, -0.1, self._ctrl_lo[2], -1.3], [0.1, 0.1, self._ctrl_hi[2], 1.3]
+        self.action_space = spaces.Box(low=np.float32(lo), high=np.float32(hi), dtype=np.float32)
 
     # ------------------------------------------------------------------ state
     @property
@@ -165,11 +161,8 @@ class PrefFlowInsertionEnv(gym.Env):
     def port_errors(self) -> dict[str, float]:
         """Geometric errors of the peg with respect to the port (privileged)."""
         spec = self.spec_task
-        px, py, pyaw = self.port_pose
-        dx, dy = self.data.qpos[0] - px, self.data.qpos[1] - py
-        c, s = math.cos(pyaw), math.sin(pyaw)
-        ex, ey = c * dx + s * dy, -s * dx + c * dy
-        yaw_err = wrap_angle(self.data.qpos[3] - pyaw, spec.symmetry)
+        ex, ey, _, yaw = world_to_frame(self.data.qpos[:4], self.port_pose)  # the true port's frame
+        yaw_err = wrap_angle(yaw, spec.symmetry)
         depth = -float(self.data.qpos[2])  # board top is z = 0
         return {
             "ex": float(ex),
@@ -230,10 +223,9 @@ class PrefFlowInsertionEnv(gym.Env):
 
     def _obs(self) -> dict:
         frame = self.port_estimate
-        pose = world_to_frame(self.data.qpos[:4], frame)
         vel = rotate_into_frame(self.data.qvel[:3], frame)
         force = rotate_into_frame(self.wrist_force(), frame)
-        state = np.concatenate([pose, vel, force]).astype(np.float32)
+        state = np.concatenate([self.to_action(self.data.qpos[:4]), vel, force]).astype(np.float32)
         obs = {"agent_pos": state}
         if self.observation_type == "pixels_agent_pos":
             obs["pixels"] = {c: self.render_camera(c) for c in self.cameras}

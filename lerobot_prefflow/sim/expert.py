@@ -15,7 +15,6 @@ Human-like imperfection, all from its own seeded generator (never the env's):
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -94,11 +93,8 @@ class ScriptedExpert:
 
     def _est_errors(self, state: dict) -> tuple[float, float, float, float]:
         """(ex, ey, yaw_err, misalignment) of the tip with respect to the *estimated* port pose."""
-        ex_, ey_, eyaw = self.estimate
-        dx, dy = state["tip_pos"][0] - ex_, state["tip_pos"][1] - ey_
-        c, s = math.cos(eyaw), math.sin(eyaw)
-        ex, ey = c * dx + s * dy, -s * dx + c * dy
-        yaw_err = wrap_angle(state["tip_yaw"] - eyaw, self.spec.symmetry)
+        ex, ey, _, yaw = world_to_frame(np.r_[state["tip_pos"], state["tip_yaw"]], self.estimate)
+        yaw_err = wrap_angle(yaw, self.spec.symmetry)
         return ex, ey, yaw_err, misalignment(self.spec, ex, ey, yaw_err)
 
     def _infer_phase(self, state: dict) -> str:

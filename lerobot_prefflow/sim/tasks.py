@@ -216,9 +216,8 @@ def world_to_frame(pose, frame) -> np.ndarray:
     demos goes to the detector's port and inherits its error.
     """
     pose = np.asarray(pose, dtype=float)
-    c, s = math.cos(frame[2]), math.sin(frame[2])
-    dx, dy = pose[0] - frame[0], pose[1] - frame[1]
-    return np.array([c * dx + s * dy, -s * dx + c * dy, pose[2], pose[3] - frame[2]])
+    x, y, z = rotate_into_frame([pose[0] - frame[0], pose[1] - frame[1], pose[2]], frame)
+    return np.array([x, y, z, pose[3] - frame[2]])
 
 
 def frame_to_world(pose, frame) -> np.ndarray:

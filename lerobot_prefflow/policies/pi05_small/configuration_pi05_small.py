@@ -42,7 +42,7 @@ class PI05SmallConfig(PI05Config):
     smooth_state_token_init: bool = True
     # Probability, per training sample, that every camera is masked out through pi05's own missing-camera path
     # (-1 images, mask False). A small base trained from scratch on a few demos otherwise steers by its images
-    # alone and ignores the state tokens (docs/results.md §2b); inference always sees every camera.
+    # alone and ignores the state tokens (docs/results.md §2b-§2c); inference always sees every camera.
     camera_dropout: float = 0.0
 
     # Smaller inputs than pi05's 224 px / 200 tokens.

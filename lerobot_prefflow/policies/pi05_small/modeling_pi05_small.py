@@ -154,4 +154,3 @@ class PI05SmallPolicy(PI05Policy):
         keep = torch.rand(img_masks[0].shape[0], device=img_masks[0].device) >= p
         images = [torch.where(keep[:, None, None, None], img, torch.full_like(img, -1.0)) for img in images]
         return images, [mask & keep for mask in img_masks]
-

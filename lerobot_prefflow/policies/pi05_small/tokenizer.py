@@ -11,7 +11,7 @@ other run of up to three digits is one token and every other character is its ow
 so two machines always produce the same ids.
 
 Measured on the simulated USB task (docs/results.md §2b): flow-matching loss after 1,500 steps 0.017 with plain
-digit tokens, 0.012 with tagged ones. Neither base reads its state strongly enough to succeed yet.
+digit tokens, 0.012 with tagged ones.
 """
 
 import re
