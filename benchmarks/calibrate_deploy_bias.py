@@ -1,12 +1,12 @@
 """Calibrate the deployment gap: frozen-base success on the ``deploy`` split as the detector bias is scaled.
 
 Issue 4 asks for a frozen base that succeeds in roughly 55-75 % of deployment episodes while the expert stays
->= 95 %. The deploy split's detector bias (``SplitSpec.port_estimate_bias``) is the knob; this script runs the
-base on validation seeds (never the reported evaluation seeds) with the bias multiplied by each ``--scales`` value
+>= 95 %. The deploy split's detector bias (``SplitSpec.bias_for(task)``) is the knob; this script runs the base on
+validation seeds (never the reported evaluation seeds) with the task's bias multiplied by each ``--scales`` value
 and prints success with a 95 % Wilson interval and the final misalignment, so the committed bias can be chosen
 from a table. Scale 0 is the deploy split's cameras and lighting with an unbiased (but noisier) detector.
 
-    python benchmarks/calibrate_deploy_bias.py --policy.path=<pretrained_model> --task usb \
+    python benchmarks/calibrate_deploy_bias.py --policy.path=<pretrained_model> --task usb --flow-steps 1 \
         --scales 0 1 1.5 2 --episodes 20 [--json out.json]
 """
 
@@ -39,8 +39,10 @@ def main() -> None:
     committed = dataclasses.replace(base.split_spec)
     rows = []
     for scale in args.scales:
-        bias = tuple(scale * b for b in committed.port_estimate_bias)
-        base.split_spec = dataclasses.replace(committed, port_estimate_bias=bias)
+        # The env applies the task's own multiple (`SplitSpec.task_bias_scale`) on top of `port_estimate_bias`.
+        base.split_spec = dataclasses.replace(
+            committed, port_estimate_bias=tuple(scale * b for b in committed.port_estimate_bias))
+        bias = base.split_spec.bias_for(args.task)
         results = []
         for seed in tqdm(episode_seeds("validation", args.episodes), desc=f"scale {scale:g}", leave=False):
             stats = run_takeover_episode(env, policy, seed, GateConfig(max_takeovers=0))

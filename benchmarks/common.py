@@ -85,6 +85,8 @@ def add_sim_policy_args(parser, split: str, episodes: int) -> None:
     parser.add_argument("--split", default=split, choices=["demo", "deploy"])
     parser.add_argument("--episodes", type=int, default=episodes, help=f"validation episodes (default: {episodes})")
     parser.add_argument("--episode-length", type=int, default=300)
+    parser.add_argument("--flow-steps", type=int, default=None,
+                        help="override the policy's num_inference_steps (prefflow-bench deploys with 1)")
 
 
 def open_sim_policy(args):
@@ -94,4 +96,6 @@ def open_sim_policy(args):
 
     env = make_env(args.task, args.split, 64, args.episode_length)
     policy = LeRobotPolicyAdapter(args.policy_path, env_config_for(args.task, args.split, 64, args.episode_length))
+    if args.flow_steps is not None:
+        policy.policy.config.num_inference_steps = args.flow_steps
     return env, policy

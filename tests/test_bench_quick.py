@@ -27,10 +27,16 @@ def quick_run(tmp_path_factory) -> Path:
 
 def test_every_stage_produced_its_artifacts(quick_run):
     task = quick_run / "usb"
-    for stage in ("demos", "base", "takeovers", "pairs"):
+    for stage in ("demos", "base", "deployed_base", "takeovers", "pairs"):
         assert (task / stage / "stage.json").is_file(), stage
     assert (task / "demos" / "dataset" / "meta" / "info.json").is_file()
     assert (task / "base" / "model" / "model.safetensors").is_file()
+    # Every method samples with the preset's flow steps: the deployed base is the trained weights, re-configured.
+    deployed = task / "deployed_base" / "model"
+    assert json.loads((deployed / "config.json").read_text())["num_inference_steps"] == 1
+    assert (deployed / "model.safetensors").resolve() == (task / "base" / "model" / "model.safetensors").resolve()
+    scorer_cfg = json.loads((task / "scorers" / "full_s0" / "model" / "config.json").read_text())
+    assert Path(scorer_cfg["base_path"]).resolve() == deployed.resolve()
     takeovers = json.loads((task / "takeovers" / "stage.json").read_text())["info"]
     assert takeovers["episodes"] == 4 and takeovers["episodes_with_takeover"] == 4
     pairs = json.loads((task / "pairs" / "stage.json").read_text())["info"]

@@ -213,8 +213,8 @@ def test_port_detector_is_unbiased_at_demo_and_biased_at_deploy():
     for name, env in (("demo", demo), ("deploy", deploy)):
         noise_xy, noise_yaw = env.split_spec.port_estimate_noise
         standard_error = np.array([noise_xy, noise_xy, noise_yaw]) / np.sqrt(len(errors[name]))
-        assert np.all(np.abs(errors[name].mean(0) - env.split_spec.port_estimate_bias) < 4 * standard_error)
-    assert np.abs(deploy.split_spec.port_estimate_bias[:2]).max() > 2 * deploy.split_spec.port_estimate_noise[0]
+        assert np.all(np.abs(errors[name].mean(0) - env.split_spec.bias_for("usb")) < 4 * standard_error)
+    assert np.abs(deploy.split_spec.bias_for("usb")[:2]).max() > 2 * deploy.split_spec.port_estimate_noise[0]
     assert demo.split_spec.port_estimate_bias == (0.0, 0.0, 0.0)
     assert errors["demo"][:, 0].std() == pytest.approx(demo.split_spec.port_estimate_noise[0], rel=0.2)
     assert errors["deploy"][:, 2].std() == pytest.approx(deploy.split_spec.port_estimate_noise[1], rel=0.2)

@@ -47,7 +47,7 @@ def run_task(bench: Benchmark, task: str, until: str) -> dict:
     demos = bench.demos(task)
     if until == "demos":
         return out
-    base = bench.base(task, demos)
+    base = bench.deployed_base(task, bench.base(task, demos))
     if until == "base":
         return out
     takeovers = bench.takeovers(task, base)

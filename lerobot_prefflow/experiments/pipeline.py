@@ -9,6 +9,7 @@ Stages per task, each cached on disk and resumable (see `stages.py`):
 
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
 import os
@@ -31,8 +32,6 @@ SCORER_CONFIG = REPO_CONFIGS / "sim" / "scorer_prefflow.json"
 
 
 def _file_hash(path: Path) -> str:
-    import hashlib
-
     return hashlib.sha256(Path(path).read_bytes()).hexdigest()[:16]
 
 # Scorer variants: (name, lerobot-train --policy.* overrides). "full" is PreferenceFlow.
@@ -126,6 +125,20 @@ class Benchmark:
 
         return self._stage(f"base:{task}", self._task_dir(task) / "base", inputs, build)
 
+    def deployed_base(self, task: str, base: StageResult) -> StageResult:
+        """The trained base as every method deploys it: the same weights, sampling with the preset's flow steps.
+
+        `num_inference_steps` only changes sampling, so this is a config edit over links to the trained files, not
+        a retraining; the base stage's own checkpoint keeps the config it was trained with.
+        """
+        p = self.preset
+        inputs = {"base": base.key, "flow_steps": p.flow_steps}
+
+        def build(tmp: Path) -> dict:
+            return {"checkpoint": str(write_deployed_checkpoint(base.path / "model", tmp / "model", p.flow_steps))}
+
+        return self._stage(f"deployed_base:{task}", self._task_dir(task) / "deployed_base", inputs, build)
+
     # 3. ---------------------------------------------------------------------------------------------------
     def takeovers(self, task: str, base: StageResult, n_episodes: int | None = None, name: str = "takeovers",
                   max_takeovers: int | None = None, seed_offset: int = 0, require_takeover: bool = True
@@ -141,8 +154,8 @@ class Benchmark:
 
         p = self.preset
         n = n_episodes or p.takeover_episodes
-        inputs = {"base": base.key, "episodes": n, "max_takeovers": max_takeovers, "seed_offset": seed_offset,
-                  "require_takeover": require_takeover, "drift_after": p.gate_drift_after,
+        inputs = {"base": base.key, "deploy": deploy_fingerprint(task), "episodes": n, "max_takeovers": max_takeovers,
+                  "seed_offset": seed_offset, "require_takeover": require_takeover, "drift_after": p.gate_drift_after,
                   "image_size": p.image_size, "episode_length": p.episode_length}
         if max_takeovers != 0:  # the correcting human's behaviour is part of what the episodes record
             inputs["correction_expert"] = asdict(CORRECTION_EXPERT_PARAMS)
@@ -256,7 +269,8 @@ class Benchmark:
 
         p = self.preset
         overrides = overrides or {}
-        inputs = {"model": model.key, "purpose": purpose, "episodes": n_episodes, "overrides": overrides,
+        inputs = {"model": model.key, "deploy": deploy_fingerprint(task), "purpose": purpose, "episodes": n_episodes,
+                  "overrides": overrides,
                   "episode_length": p.episode_length}
         tag = "_".join(f"{k}{v}" for k, v in sorted(overrides.items())) or "default"
 
@@ -305,6 +319,32 @@ class _GradNormRecorder:
             return None
         steps = len(self.per_step[0])
         return [sum(c[i] for c in self.per_step) / len(self.per_step) for i in range(steps)]
+
+
+def deploy_fingerprint(task: str) -> str:
+    """What a deploy-split episode of `task` depends on beyond its seed: the sim version and the split's settings."""
+    from lerobot_prefflow.sim.tasks import get_split
+
+    split = get_split("deploy")
+    blob = json.dumps({"sim": SIM_VERSION, "split": asdict(split), "bias": split.bias_for(task).tolist()},
+                      sort_keys=True, default=str)
+    return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+
+def write_deployed_checkpoint(trained: Path, out: Path, flow_steps: int) -> Path:
+    """`out` = links to every file of the checkpoint `trained`, with `num_inference_steps` set in its configs."""
+    trained = Path(trained).resolve()
+    out.mkdir(parents=True)
+    for src in sorted(trained.iterdir()):
+        dst = out / src.name
+        if src.name in ("config.json", "train_config.json"):
+            cfg = json.loads(src.read_text())
+            (cfg["policy"] if src.name == "train_config.json" else cfg)["num_inference_steps"] = flow_steps
+            dst.write_text(json.dumps(cfg, indent=4))
+        else:
+            # Relative, so the workdir can move; `out` sits at the same depth as the base stage's folders.
+            dst.symlink_to(os.path.relpath(src, out.resolve()))
+    return out
 
 
 def _pairs_counts(root: Path) -> dict:

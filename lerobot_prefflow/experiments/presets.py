@@ -28,6 +28,10 @@ class Preset:
     videos: int = 1  # frozen-vs-guided episode videos per task
     ablations: bool = True  # False: Table I only (frozen, Intervention BC, QGF, PreferenceFlow)
     gate_drift_after: int | None = None  # takeover gate: steps before "drifting away" counts (None: the sim's)
+    # Euler steps of the deployed sampler, the same for every method (frozen, BC, QGF, PreferenceFlow). Chosen on
+    # validation seeds (docs/results.md §2e): with 3 steps the frozen velocity field undoes the guidance of the
+    # first steps; with 1 the one guided step acts on the clean estimate whole.
+    flow_steps: int = 1
     extra: dict = field(default_factory=dict)
 
     def to_dict(self) -> dict:

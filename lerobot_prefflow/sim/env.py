@@ -253,7 +253,7 @@ class PrefFlowInsertionEnv(gym.Env):
         # Drawn after the start pose so that port and start poses are the same for a seed with or without it.
         noise_xy, noise_yaw = sp.port_estimate_noise
         error = rng.normal(size=3) * np.array([noise_xy, noise_xy, noise_yaw])
-        self.port_estimate = self.port_pose + np.asarray(sp.port_estimate_bias) + error
+        self.port_estimate = self.port_pose + sp.bias_for(self.spec_task.name) + error
         if options and "start" in options:  # explicit world start pose (tests, takeovers from chosen states)
             start = np.asarray(options["start"], dtype=float)
         start = np.clip(start, self._ctrl_lo, self._ctrl_hi)

@@ -127,6 +127,8 @@ def run_takeover_episode(env, policy: Policy, seed: int, gate_cfg: GateConfig | 
     fps = base.metadata["render_fps"]
     obs, info = env.reset(seed=seed)
     policy.reset()
+    if hasattr(policy, "seed"):  # a sampling policy draws its noise from the episode's seed: reruns are identical
+        policy.seed(seed)
     gate = TakeoverGate(spec, cfg)
     expert = ScriptedExpert(spec, seed=expert_seed(seed), params=expert_params or CORRECTION_EXPERT_PARAMS, fps=fps)
     human, pending, pending_reason, seg_start, last_end = False, None, None, 0, -10**9
@@ -230,6 +232,12 @@ class LeRobotPolicyAdapter:
 
     def reset(self) -> None:
         self.policy.reset()
+
+    def seed(self, seed: int) -> None:
+        """Seed the flow noise from the episode seed, so that a rerun of an episode is identical."""
+        import torch
+
+        torch.manual_seed(seed)
 
     def act(self, obs: dict, task: str) -> np.ndarray:
         import torch

@@ -151,7 +151,14 @@ class SplitSpec:
     light_dir: tuple[float, float, float] = (-0.3, 0.4, -1.0)
     light_diffuse: float = 0.75
     board_rgba: tuple[float, float, float, float] = (0.62, 0.64, 0.60, 1.0)
+    # Per-task multiple of ``port_estimate_bias`` (tasks not listed: 1). The tasks' clearances differ, so one bias
+    # cannot put every task's frozen base in the 55-75 % band; each task's multiple is calibrated separately.
+    task_bias_scale: tuple[tuple[str, float], ...] = ()
     extra: dict = field(default_factory=dict)
+
+    def bias_for(self, task: str) -> np.ndarray:
+        """The detector bias (x m, y m, yaw rad) of this split for ``task``."""
+        return dict(self.task_bias_scale).get(task, 1.0) * np.asarray(self.port_estimate_bias, dtype=float)
 
 
 SPLIT_SPECS: dict[str, SplitSpec] = {
@@ -175,6 +182,7 @@ SPLIT_SPECS: dict[str, SplitSpec] = {
         # (0.35 mm, -0.25 mm, 0.5°), 8/20 with 1.5x that.
         port_estimate_bias=(0.44e-3, -0.31e-3, math.radians(0.62)),
         port_estimate_noise=(0.15e-3, math.radians(0.3)),
+        task_bias_scale=(("ethernet", 1.4),),
         # The policy's cameras and lighting are the demo cell's: with the earlier deploy lighting and board colour
         # the base fell to 4/16 without any detector bias, a global failure no local correction could fix.
     ),

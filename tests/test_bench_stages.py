@@ -1,0 +1,74 @@
+"""The benchmark's stage plumbing that the quick run does not pin down by itself."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+
+from lerobot_prefflow.experiments.pipeline import deploy_fingerprint, write_deployed_checkpoint
+from lerobot_prefflow.experiments.stages import run_stage
+from lerobot_prefflow.sim import tasks
+
+
+def test_deployed_checkpoint_changes_only_the_flow_steps(tmp_path):
+    trained = tmp_path / "base" / "train" / "pretrained_model"
+    trained.mkdir(parents=True)
+    (trained / "config.json").write_text(json.dumps({"type": "pi05_small", "num_inference_steps": 3, "chunk_size": 20}))
+    (trained / "train_config.json").write_text(json.dumps({"policy": {"num_inference_steps": 3}, "steps": 1500}))
+    (trained / "model.safetensors").write_bytes(b"weights")
+    out = tmp_path / "deployed_base" / "model"
+    write_deployed_checkpoint(trained, out, flow_steps=1)
+    assert json.loads((out / "config.json").read_text()) == {"type": "pi05_small", "num_inference_steps": 1,
+                                                            "chunk_size": 20}
+    assert json.loads((out / "train_config.json").read_text()) == {"policy": {"num_inference_steps": 1}, "steps": 1500}
+    assert (out / "model.safetensors").is_symlink() and (out / "model.safetensors").read_bytes() == b"weights"
+    # The trained checkpoint itself is untouched.
+    assert json.loads((trained / "config.json").read_text())["num_inference_steps"] == 3
+    # Relative links: the whole workdir can move.
+    moved = tmp_path.rename(tmp_path.with_name(tmp_path.name + "_moved"))
+    assert (moved / "deployed_base" / "model" / "model.safetensors").read_bytes() == b"weights"
+
+
+def test_deploy_bias_is_per_task_and_in_the_stage_keys(monkeypatch):
+    split = tasks.get_split("deploy")
+    base = np.asarray(split.port_estimate_bias)
+    scales = dict(split.task_bias_scale)
+    for task in tasks.TASKS:
+        assert np.allclose(split.bias_for(task), scales.get(task, 1.0) * base)
+    assert np.allclose(tasks.get_split("demo").bias_for("usb"), 0.0)
+    # A changed deploy split gives takeovers and evaluations new cache keys, so stale episodes are never reused.
+    before = deploy_fingerprint("usb")
+    changed = dataclasses.replace(split, port_estimate_bias=tuple(2 * base))
+    monkeypatch.setitem(tasks.SPLIT_SPECS, "deploy", changed)
+    assert deploy_fingerprint("usb") != before
+
+
+def test_a_stage_is_skipped_only_for_the_same_inputs(tmp_path):
+    calls = []
+
+    def build(tmp):
+        calls.append(tmp)
+        (tmp / "out.txt").write_text("done")
+        return {"n": len(calls)}
+
+    first = run_stage("s", tmp_path / "s", {"a": 1}, build)
+    again = run_stage("s", tmp_path / "s", {"a": 1}, build)
+    changed = run_stage("s", tmp_path / "s", {"a": 2}, build)
+    assert (first.skipped, again.skipped, changed.skipped) == (False, True, False)
+    assert len(calls) == 2 and changed.info["n"] == 2
+    assert not (tmp_path / "s.partial").exists()
+
+
+def test_an_interrupted_stage_leaves_no_result_that_looks_complete(tmp_path):
+    def crash(tmp):
+        (tmp / "half.txt").write_text("half")
+        raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        run_stage("s", tmp_path / "s", {"a": 1}, crash)
+    assert not (tmp_path / "s" / "stage.json").exists()
+    resumed = run_stage("s", tmp_path / "s", {"a": 1}, lambda tmp: {"ok": True})
+    assert not resumed.skipped and resumed.info["ok"] and not (tmp_path / "s" / "half.txt").exists()
