@@ -20,6 +20,8 @@ import sys
 import time
 from pathlib import Path
 
+from lerobot_prefflow.sim.tasks import TASKS
+
 from .pipeline import SCORER_VARIANTS, Benchmark, episodes_for_data_size
 from .presets import PRESETS, Preset
 from .report import machine_description, write_report
@@ -221,7 +223,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--preset", choices=sorted(PRESETS), default="quick", help="experiment size (default: quick)")
     parser.add_argument("--workdir", type=Path, default=None,
                         help="where every stage caches its output (default: outputs/bench/<preset>)")
-    parser.add_argument("--tasks", default=None, help="comma-separated subset of the preset's tasks")
+    parser.add_argument("--tasks", default=None,
+                        help=f"comma-separated tasks instead of the preset's (any of {', '.join(TASKS)})")
     parser.add_argument("--stage", choices=STAGES, default="report",
                         help="run the pipeline up to and including this stage (default: everything)")
     parser.add_argument("--force", default="", help="comma-separated stage names to rebuild even if cached")
@@ -233,9 +236,9 @@ def main(argv: list[str] | None = None) -> int:
 
     preset = PRESETS[args.preset]
     if args.tasks:
-        unknown = set(args.tasks.split(",")) - set(preset.tasks)
+        unknown = set(args.tasks.split(",")) - set(TASKS)
         if unknown:
-            parser.error(f"--tasks {sorted(unknown)} not in preset {preset.name}: choose from {list(preset.tasks)}")
+            parser.error(f"--tasks {sorted(unknown)}: unknown task; choose from {', '.join(TASKS)}")
         preset = Preset(**{**preset.to_dict(), "tasks": tuple(args.tasks.split(","))})
     workdir = args.workdir or Path("outputs") / "bench" / preset.name
     bench = Benchmark(preset, workdir, force=tuple(s for s in args.force.split(",") if s))

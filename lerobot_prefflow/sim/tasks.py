@@ -182,7 +182,7 @@ SPLIT_SPECS: dict[str, SplitSpec] = {
         # (0.35 mm, -0.25 mm, 0.5°), 8/20 with 1.5x that.
         port_estimate_bias=(0.44e-3, -0.31e-3, math.radians(0.62)),
         port_estimate_noise=(0.15e-3, math.radians(0.3)),
-        task_bias_scale=(("ethernet", 1.4),),
+        task_bias_scale=(("ethernet", 1.4), ("sata", 0.75)),
         # The policy's cameras and lighting are the demo cell's: with the earlier deploy lighting and board colour
         # the base fell to 4/16 without any detector bias, a global failure no local correction could fix.
     ),
