@@ -177,12 +177,12 @@ SPLIT_SPECS: dict[str, SplitSpec] = {
         start_xy_range=0.005,
         start_z_range=(0.015, 0.025),
         start_yaw_range=math.radians(6.0),
-        # Calibrated so that the committed sim base succeeds in 55-75 % of validation episodes
-        # (benchmarks/calibrate_deploy_bias.py; docs/results.md §2c): 21/30 with this bias, 14/16 with
-        # (0.35 mm, -0.25 mm, 0.5°), 8/20 with 1.5x that.
+        # Calibrated per task so that each task's sim base, sampled as prefflow-bench deploys it (1 flow step),
+        # succeeds in 55-75 % of validation episodes (benchmarks/calibrate_deploy_bias.py; docs/results.md §2f):
+        # ethernet 24/40, usb 21/40, sata 28/40, charger 27/40.
         port_estimate_bias=(0.44e-3, -0.31e-3, math.radians(0.62)),
         port_estimate_noise=(0.15e-3, math.radians(0.3)),
-        task_bias_scale=(("ethernet", 1.4), ("sata", 0.75)),
+        task_bias_scale=(("ethernet", 1.4), ("sata", 0.75), ("charger", 1.45)),
         # The policy's cameras and lighting are the demo cell's: with the earlier deploy lighting and board colour
         # the base fell to 4/16 without any detector bias, a global failure no local correction could fix.
     ),
