@@ -39,11 +39,16 @@ def test_deploy_bias_is_per_task_and_in_the_stage_keys(monkeypatch):
     for task in tasks.TASKS:
         assert np.allclose(split.bias_for(task), scales.get(task, 1.0) * base)
     assert np.allclose(tasks.get_split("demo").bias_for("usb"), 0.0)
-    # A changed deploy split gives takeovers and evaluations new cache keys, so stale episodes are never reused.
-    before = deploy_fingerprint("usb")
+    # A changed deploy split gives takeovers and evaluations new cache keys, so stale episodes are never reused...
+    before = {task: deploy_fingerprint(task) for task in tasks.TASKS}
     changed = dataclasses.replace(split, port_estimate_bias=tuple(2 * base))
     monkeypatch.setitem(tasks.SPLIT_SPECS, "deploy", changed)
-    assert deploy_fingerprint("usb") != before
+    assert deploy_fingerprint("usb") != before["usb"]
+    # ...but another task's bias multiple leaves this task's episodes, and so its cached stages, alone.
+    other = dataclasses.replace(split, task_bias_scale=(*split.task_bias_scale, ("usb", 2.0)))
+    monkeypatch.setitem(tasks.SPLIT_SPECS, "deploy", other)
+    assert deploy_fingerprint("usb") != before["usb"]
+    assert all(deploy_fingerprint(t) == before[t] for t in tasks.TASKS if t != "usb")
 
 
 def test_a_stage_is_skipped_only_for_the_same_inputs(tmp_path):

@@ -9,6 +9,7 @@ Stages per task, each cached on disk and resumable (see `stages.py`):
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import logging
@@ -326,7 +327,9 @@ def deploy_fingerprint(task: str) -> str:
     from lerobot_prefflow.sim.tasks import get_split
 
     split = get_split("deploy")
-    blob = json.dumps({"sim": SIM_VERSION, "split": asdict(split), "bias": split.bias_for(task).tolist()},
+    # Other tasks' bias multiples do not change this task's episodes: resolve this task's into its bias.
+    shared = asdict(dataclasses.replace(split, task_bias_scale=()))
+    blob = json.dumps({"sim": SIM_VERSION, "split": shared, "bias": split.bias_for(task).tolist()},
                       sort_keys=True, default=str)
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
