@@ -99,3 +99,11 @@ def open_sim_policy(args):
     if args.flow_steps is not None:
         policy.policy.config.num_inference_steps = args.flow_steps
     return env, policy
+
+
+def write_json(path: str, args, rows: list) -> None:
+    """A benchmark's rows with the arguments that made them."""
+    import json
+
+    with open(path, "w") as f:
+        json.dump({"args": vars(args), "rows": rows}, f, indent=2)

@@ -12,10 +12,9 @@ the detector's frame (privileged): what a demo-trained base, aiming at the frame
 from __future__ import annotations
 
 import argparse
-import json
 
 import numpy as np
-from common import add_sim_policy_args, open_sim_policy
+from common import add_sim_policy_args, open_sim_policy, write_json
 
 NEAR_PORT = 0.005  # m above the board: below this a row counts as "at or in the port"
 
@@ -32,7 +31,6 @@ def main() -> None:
     from lerobot.envs import preprocess_observation
 
     from lerobot_prefflow.sim.seeds import episode_seeds
-    from lerobot_prefflow.sim.tasks import world_to_frame
 
     env, adapter = open_sim_policy(args)
     sim, policy = env.unwrapped, adapter.policy
@@ -44,7 +42,7 @@ def main() -> None:
         obs, _ = env.reset(seed=seed)
         adapter.reset()
         torch.manual_seed(seed)
-        needed = world_to_frame([sim.port_pose[0], sim.port_pose[1], 0.0, sim.port_pose[2]], sim.port_estimate)
+        needed = sim.true_port_in_frame()
         queue: list = []
         for _ in range(args.max_steps):
             if not queue:
@@ -80,8 +78,7 @@ def main() -> None:
         print(f"| {name} | {len(sel)} | {1e3 * s[0]:+.2f}, {1e3 * s[1]:+.2f}, {1e3 * s[2]:+.2f} | "
               f"{np.degrees(s[3]):+.3f} | {1e3 * n[0]:+.2f}, {1e3 * n[1]:+.2f} | {np.degrees(n[3]):+.2f} |")
     if args.json:
-        with open(args.json, "w") as f:
-            json.dump({"args": vars(args), "rows": rows}, f, indent=2)
+        write_json(args.json, args, rows)
 
 
 if __name__ == "__main__":

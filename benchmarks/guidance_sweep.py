@@ -16,9 +16,8 @@ measures it, and two diagnostics that locate the harm when guidance does not hel
 from __future__ import annotations
 
 import argparse
-import json
 
-from common import add_sim_policy_args, open_sim_policy
+from common import add_sim_policy_args, open_sim_policy, write_json
 
 DIMS = {"x": 0, "y": 1, "z": 2, "yaw": 3}
 
@@ -42,7 +41,6 @@ def main() -> None:
     import lerobot_prefflow.guidance as guidance
     from lerobot_prefflow.experiments.stats import wilson_interval
     from lerobot_prefflow.sim.seeds import episode_seeds
-    from lerobot_prefflow.sim.tasks import world_to_frame
 
     keep = torch.ones(4)
     for name in filter(None, args.mask.split("+")):
@@ -68,8 +66,7 @@ def main() -> None:
             obs, _ = env.reset(seed=seed)
             policy.reset()
             torch.manual_seed(seed)  # the same flow noise for every row: paired comparisons, reproducible table
-            correction = world_to_frame([sim.port_pose[0], sim.port_pose[1], 0.0, sim.port_pose[2]], sim.port_estimate)
-            correction[2] = 0.0  # the true port in the detector's frame; a demo-trained base aims at the origin
+            correction = sim.true_port_in_frame()
             done, info = False, {}
             while not done:
                 action = policy.act(obs, sim.task_description)
@@ -90,8 +87,7 @@ def main() -> None:
         print(f"| {r['flow_steps']} | {w} | {r['successes']}/{r['episodes']} | "
               f"[{100 * r['wilson95'][0]:.0f}, {100 * r['wilson95'][1]:.0f}] % |")
     if args.json:
-        with open(args.json, "w") as f:
-            json.dump({"args": vars(args), "rows": rows}, f, indent=2)
+        write_json(args.json, args, rows)
 
 
 if __name__ == "__main__":

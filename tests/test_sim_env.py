@@ -312,3 +312,11 @@ def test_vector_env_reports_success_in_final_info_like_lerobot_eval_reads_it():
         assert bool(info["final_info"]["is_success"][0]) is True
     finally:
         vec.close()
+
+
+def test_true_port_in_frame_is_the_action_that_targets_the_true_port():
+    env = PrefFlowInsertionEnv(task="usb", split="deploy", observation_type="agent_pos")
+    env.reset(seed=3)
+    seated = np.r_[env.port_pose[:2], 0.0, env.port_pose[2]]
+    assert np.allclose(env.true_port_in_frame(), env.to_action(seated), atol=1e-9)
+    assert np.abs(env.true_port_in_frame()[:2]).max() > 1e-4  # the deploy detector's bias shows up

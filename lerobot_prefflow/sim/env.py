@@ -152,6 +152,13 @@ class PrefFlowInsertionEnv(gym.Env):
         """The action that targets ``world_pose = [x, y, z, yaw]`` (world frame) in this episode."""
         return world_to_frame(world_pose, self.port_estimate)
 
+    def true_port_in_frame(self) -> np.ndarray:
+        """The true seated pose ``[x, y, 0, yaw]`` as an action in the detector frame (privileged): what a policy
+        aiming at the frame's origin, as a demo-trained one does, is off by."""
+        pose = world_to_frame([self.port_pose[0], self.port_pose[1], 0.0, self.port_pose[2]], self.port_estimate)
+        pose[2] = 0.0
+        return pose
+
     def wrist_force(self) -> np.ndarray:
         """Contact load on the wrist in the world frame (fz > 0 when pressing down on the board)."""
         f_site = self.data.sensordata[self._force_adr : self._force_adr + 3]
