@@ -69,9 +69,29 @@ class ConditioningCache:
         mask = torch.from_numpy(np.ascontiguousarray(self.mask[rows])).to(device)
         return tokens, mask
 
+    def covers(self, dataset_meta) -> bool:
+        """Whether every frame of the dataset described by `dataset_meta` has a row here."""
+        return int(self.meta["frames"]) == int(dataset_meta.total_frames)
+
     @property
     def bytes_per_frame(self) -> int:
         return self.meta["tokens"] * self.meta["dim"] * np.dtype(self.meta["dtype"]).itemsize + self.meta["tokens"]
+
+
+def stop_decoding_videos(dataset_meta) -> list[str]:
+    """Drop the video features from a dataset's metadata so that its frames are read without decoding them.
+
+    With the cache on, a training step reads the conditioning tokens by frame index and never looks at the
+    cameras, yet LeRobotDataset decodes every video stream of every frame it returns (about 90 % of a scorer step
+    on the simulated benchmark). lerobot-train hands the policy the same metadata object its dataset reads with,
+    so removing the video keys there stops the decoding. The policy's input features were taken from the
+    metadata before, and nothing is written back to disk. Returns the keys removed.
+    """
+    features = dataset_meta.features  # the live dict the dataset reader consults
+    removed = [key for key, feature in features.items() if feature.get("dtype") == "video"]
+    for key in removed:
+        del features[key]
+    return removed
 
 
 @torch.no_grad()

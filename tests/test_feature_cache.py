@@ -97,3 +97,44 @@ def test_cache_rows_follow_the_dataset_index(base_dir, dataset, processors, tmp_
     torch.testing.assert_close(tokens, encoded.tokens, rtol=1e-5, atol=1e-6)
     assert torch.equal(mask, encoded.mask)
     assert isinstance(ConditioningCache(cache.directory).tokens, np.memmap)
+
+
+
+@pytest.fixture(scope="module")
+def video_pairs_dir(tmp_path_factory):
+    from lerobot_prefflow.data.synthetic import write_synthetic_pairs_dataset
+
+    from .conftest import ACTION_DIM, CAMERAS, STATE_DIM
+
+    root = tmp_path_factory.mktemp("video_pairs") / "pairs"
+    write_synthetic_pairs_dataset(root, camera_keys=tuple(CAMERAS), state_dim=STATE_DIM, action_dim=ACTION_DIM,
+                                  episodes=2, use_videos=True)
+    return root
+
+
+def test_lerobot_train_frames_skip_video_decoding_with_the_cache(base_dir, video_pairs_dir, processors, tmp_path):
+    """Built by lerobot's factory as lerobot-train builds it, the cached policy stops the training dataset from
+    decoding its cameras; the loss on those image-less frames equals the uncached loss on full frames."""
+    from lerobot.policies.factory import make_policy as lerobot_make_policy
+
+    from lerobot_prefflow.policies.prefflow.configuration_prefflow import PrefflowConfig
+
+    full = LeRobotDataset("local/pairs", root=video_pairs_dir)
+    train_set = LeRobotDataset("local/pairs", root=video_pairs_dir)
+    cameras = list(train_set.meta.video_keys)
+    assert len(cameras) == 2 and all(key in train_set[0] for key in cameras)
+    config = PrefflowConfig(base_path=str(base_dir), device="cpu", push_to_hub=False, use_feature_cache=True,
+                            feature_cache_dtype="float32", feature_cache_dir=str(tmp_path))
+    cached = lerobot_make_policy(config, ds_meta=train_set.meta)
+    assert train_set.meta.video_keys == [] and not any(key in train_set[0] for key in cameras)
+    assert all(key in cached.config.input_features for key in cameras)  # the policy's features are unchanged
+    assert LeRobotDataset("local/pairs", root=video_pairs_dir).meta.video_keys == cameras  # nothing on disk changed
+
+    plain = make_policy(base_dir)
+    plain.scorer.load_state_dict(cached.scorer.state_dict())
+    pre, _ = processors
+    rows = [0, 3, 9, 12, 15]
+    logs_plain, _ = _losses_and_grads(plain, _batch(full, rows, pre))
+    logs_cached, _ = _losses_and_grads(cached, _batch(train_set, rows, pre))
+    assert logs_cached["n_pairs"] == logs_plain["n_pairs"] > 0
+    assert logs_cached["loss"] == pytest.approx(logs_plain["loss"], rel=1e-5, abs=1e-7)

@@ -39,6 +39,7 @@ from ...data.schema import (
     ROLE_PAIR,
     check_pairs_features,
 )
+from ...feature_cache import stop_decoding_videos
 from ...hub import PrefflowHubMixin
 from ...guidance import GuidanceStats, compiled_gradient_fn, rerank_chunks, sample_guided_chunk
 from ...losses import (
@@ -126,6 +127,11 @@ class PrefflowPolicy(PrefflowHubMixin, PreTrainedPolicy):
         self._feature_cache = None
         if config.use_feature_cache and dataset_meta is not None:
             self._feature_cache = self._open_feature_cache(resolved, fingerprint, dataset_meta)
+            if self._feature_cache.covers(dataset_meta):  # lerobot-train's dataset reads with this metadata
+                skipped = stop_decoding_videos(dataset_meta)
+                if skipped:
+                    logger.info("prefflow: training frames are read without decoding %s (the cache replaces "
+                                "them)", ", ".join(skipped))
         self.reset()
 
     def _open_feature_cache(self, resolved, fingerprint: str, dataset_meta):
