@@ -73,6 +73,12 @@ def test_results_have_every_table(quick_run):
     assert (docs / "figures" / "data_size.png").stat().st_size > 1000
     assert (docs / "figures" / "grad_norm_per_flow_step.png").stat().st_size > 1000
     assert len(results["videos"]) == 2 and all((docs / v).is_file() for v in results["videos"])
+    compute = results["compute"]  # every stage the run used, with its build time
+    assert {"demos", "base", "deployed_base", "takeovers", "pairs", "scorer", "bc", "rollouts", "qgf", "eval"} <= set(
+        compute["per_stage"])
+    assert compute["per_stage"]["scorer"]["stages"] == 8  # 7 variants + the 2-episode data-size scorer
+    assert compute["total_seconds"] == pytest.approx(sum(k["seconds"] for k in compute["per_stage"].values()))
+    assert "## Compute" in md
 
 
 def test_rerun_is_fully_cached(quick_run, tmp_path):

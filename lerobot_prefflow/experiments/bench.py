@@ -217,6 +217,17 @@ def aggregate(preset: Preset, per_task: dict[str, dict]) -> dict:
     }
 
 
+def compute_summary(stage_seconds: dict[str, dict]) -> dict:
+    """Seconds per stage kind over every stage the run used, as recorded when each was built."""
+    kinds: dict[str, dict] = {}
+    for record in stage_seconds.values():
+        kind = kinds.setdefault(record["stage"], {"stages": 0, "seconds": 0.0, "built_now": 0})
+        kind["stages"] += 1
+        kind["seconds"] += record["seconds"] or 0.0
+        kind["built_now"] += not record["cached"]
+    return {"per_stage": kinds, "total_seconds": sum(k["seconds"] for k in kinds.values())}
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="prefflow-bench", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -250,6 +261,7 @@ def main(argv: list[str] | None = None) -> int:
         logger.info("stopped after stage %s; outputs in %s", args.stage, workdir)
         return 0
     results = aggregate(preset, per_task)
+    results["compute"] = compute_summary(bench.stage_seconds)
     docs = args.docs or (Path("docs") if preset.name == "paper" else workdir / "docs")
     (docs / "videos").mkdir(parents=True, exist_ok=True)
     copied = []

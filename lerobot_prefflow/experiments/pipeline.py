@@ -88,9 +88,14 @@ class Benchmark:
         self.preset = preset
         self.workdir = Path(workdir).resolve()  # subprocesses run in other folders
         self.force = set(force)
+        # Every stage this run used, with the seconds it took when it was built (now or in an earlier run).
+        self.stage_seconds: dict[str, dict] = {}
 
     def _stage(self, name: str, path: Path, inputs: dict, build) -> StageResult:
-        return run_stage(name, path, inputs, build, force=name.split(":")[0] in self.force)
+        result = run_stage(name, path, inputs, build, force=name.split(":")[0] in self.force)
+        self.stage_seconds[str(result.path)] = {"stage": name.split(":")[0], "task": name.split(":")[1],
+                                                "seconds": result.info.get("seconds"), "cached": result.skipped}
+        return result
 
     def _task_dir(self, task: str) -> Path:
         return self.workdir / task

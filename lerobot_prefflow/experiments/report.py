@@ -111,6 +111,16 @@ def write_report(results: dict, out_md: Path, out_json: Path, figures_dir: Path,
         d = results["data"].get(t, {})
         md.append(f"| {t} | {d.get('demos')} | {d.get('takeover_episodes')} | {_fmt(d.get('takeover_seconds'))} | "
                   f"{d.get('pairs')} | {d.get('anchors')} | {_fmt(d.get('base_success_with_takeovers'))} |")
+    compute = results.get("compute")
+    if compute:
+        md += ["", "## Compute", "",
+               "Seconds each stage took when it was built, summed over every stage this report used (stages "
+               "cached from an earlier run count with their recorded time; latency and videos are not stages).", "",
+               "| stage | stages | built in this run | minutes |", "|---|---|---|---|"]
+        for kind, row in compute["per_stage"].items():
+            md.append(f"| {kind} | {row['stages']} | {row['built_now']} | {row['seconds'] / 60:.1f} |")
+        md.append(f"| **total** | | | **{compute['total_seconds'] / 60:.1f}** "
+                  f"({compute['total_seconds'] / 3600:.2f} h) |")
     md += ["", "Every number above is in the JSON: `" + rel(out_json) + "`.", ""]
     out_md.parent.mkdir(parents=True, exist_ok=True)
     out_md.write_text("\n".join(md))
