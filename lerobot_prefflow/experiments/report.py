@@ -157,8 +157,12 @@ def _plot_grad_norms(results: dict, path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    series = results.get("grad_norms", {})
+    if series and all(len(norms) == 1 for per_task in series.values() for norms in per_task.values() if norms):
+        _plot_single_step_grad_norms(series, path)  # one flow step: a line per method would be a single dot
+        return
     fig, ax = plt.subplots(figsize=(4.5, 3.2))
-    for label, per_task in results.get("grad_norms", {}).items():
+    for label, per_task in series.items():
         for task, norms in per_task.items():
             if norms:
                 ts = [1 - i / len(norms) for i in range(len(norms))]
@@ -168,6 +172,30 @@ def _plot_grad_norms(results: dict, path: Path) -> None:
     ax.invert_xaxis()
     ax.grid(alpha=0.3)
     ax.legend(fontsize=6)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def _plot_single_step_grad_norms(series: dict[str, dict[str, list[float]]], path: Path) -> None:
+    """Grouped bars of the mean ‖∇F‖ at the deployed sampler's single flow step: methods × tasks."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    methods = list(series)
+    tasks = sorted({task for per_task in series.values() for task in per_task})
+    width = 0.8 / max(len(methods), 1)
+    fig, ax = plt.subplots(figsize=(5.5, 3.2))
+    for i, method in enumerate(methods):
+        values = [(series[method].get(task) or [float("nan")])[0] for task in tasks]
+        ax.bar([j + (i - (len(methods) - 1) / 2) * width for j in range(len(tasks))], values, width, label=method)
+    ax.set_xticks(range(len(tasks)), tasks)
+    ax.set_ylabel("mean ‖∇F(s, â0)‖ (1 flow step)")
+    ax.set_yscale("log")
+    ax.grid(alpha=0.3, axis="y")
+    ax.legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
