@@ -240,8 +240,8 @@ def main(argv: list[str] | None = None) -> int:
                         help="run the pipeline up to and including this stage (default: everything)")
     parser.add_argument("--force", default="", help="comma-separated stage names to rebuild even if cached")
     parser.add_argument("--docs", type=Path, default=None,
-                        help="where results.md, results.json and figures go (default: docs/ for paper, "
-                             "<workdir>/docs for quick)")
+                        help="where results.md, results.json and figures go (default: docs/paper/ for paper, "
+                             "<workdir>/docs otherwise)")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s", force=True)
 
@@ -262,7 +262,7 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     results = aggregate(preset, per_task)
     results["compute"] = compute_summary(bench.stage_seconds)
-    docs = args.docs or (Path("docs") if preset.name == "paper" else workdir / "docs")
+    docs = args.docs or (Path("docs") / "paper" if preset.name == "paper" else workdir / "docs")
     (docs / "videos").mkdir(parents=True, exist_ok=True)
     copied = []
     for video in results["videos"]:  # small mp4s, kept beside the results so they can be committed
