@@ -45,8 +45,8 @@ PRESETS: dict[str, Preset] = {
         failed_rollouts=2, scorer_steps=10, scorer_batch=8, bc_steps=5, val_episodes=1, eval_episodes=2,
         guidance_grid=(0.5, 2.0), data_sizes=(0, 2, 4), episode_length=60, gate_drift_after=20, latency_repeats=5,
     ),
-    # The paper's protocol (50 demos, 50 takeover episodes, 50 trials per task and method), sized for ≤ 3 h on
-    # 2 CPU cores where possible.
+    # The paper's protocol (50 demos, 50 takeover episodes, 50 trials per task and method). On 2 CPU cores its
+    # stages took 3.85 h for three of the four tasks (docs/paper/results.md, "Compute").
     "paper": Preset(
         name="paper", tasks=("ethernet", "usb", "sata", "charger"), demos=50, base_steps=1500, base_batch=32,
         takeover_episodes=50, failed_rollouts=50, scorer_steps=600, scorer_batch=32, bc_steps=400,
