@@ -99,7 +99,6 @@ def test_cache_rows_follow_the_dataset_index(base_dir, dataset, processors, tmp_
     assert isinstance(ConditioningCache(cache.directory).tokens, np.memmap)
 
 
-
 @pytest.fixture(scope="module")
 def video_pairs_dir(tmp_path_factory):
     from lerobot_prefflow.data.synthetic import write_synthetic_pairs_dataset

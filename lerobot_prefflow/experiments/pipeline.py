@@ -93,8 +93,8 @@ class Benchmark:
 
     def _stage(self, name: str, path: Path, inputs: dict, build) -> StageResult:
         result = run_stage(name, path, inputs, build, force=name.split(":")[0] in self.force)
-        self.stage_seconds[str(result.path)] = {"stage": name.split(":")[0], "task": name.split(":")[1],
-                                                "seconds": result.info.get("seconds"), "cached": result.skipped}
+        self.stage_seconds[str(result.path)] = {"stage": name.split(":")[0], "seconds": result.info.get("seconds"),
+                                                "cached": result.skipped}
         return result
 
     def _task_dir(self, task: str) -> Path:
