@@ -53,6 +53,9 @@ def test_every_stage_produced_its_artifacts(quick_run):
     result = json.loads(evals[0].read_text())
     assert len(result["successes"]) == len(result["seeds"]) and all(s >= 300_000 or 200_000 <= s < 300_000
                                                                        for s in result["seeds"])
+    # Evaluation episodes run batched, as many together as the stage has (the quick preset's 2 trials).
+    frozen = json.loads((task / "evals" / "frozen_evaluation_default" / "result.json").read_text())
+    assert frozen["batch_size"] == 2 and len(frozen["seeds"]) == 2
 
 
 def test_results_have_every_table(quick_run):

@@ -112,3 +112,53 @@ def test_lerobot_train_trains_pi05_small_on_sim_demos(tmp_path):
 
     assert make_policy(ckpt).backbone.action_dim == 4
     shutil.rmtree(tmp_path / "out")
+
+
+@pytest.mark.parametrize("mode", ["pi05", "base", "guided", "rerank"])
+def test_batched_evaluation_reproduces_one_episode_at_a_time(trained_scorer, sim_base, mode):
+    """A wave of episodes in one batched policy call gives each episode the actions it gets alone."""
+    import numpy as np
+
+    from lerobot_prefflow.sim.evaluation import evaluate_batched, run_episode_wave
+    from lerobot_prefflow.sim.recording import make_env
+    from lerobot_prefflow.sim.takeovers import (GateConfig, LeRobotPolicyAdapter, env_config_for,
+                                                run_takeover_episode)
+
+    length, seeds = 12, [3, 7, 11]
+    adapter = LeRobotPolicyAdapter(sim_base if mode == "pi05" else trained_scorer,
+                                   env_config_for("usb", "deploy", 64, length))
+    if mode != "pi05":  # "pi05": LeRobot's own PI05Policy, as the frozen base is deployed
+        adapter.policy.config.inference_mode = mode
+        adapter.policy.config.guidance_weight = 1.0
+    envs = [make_env("usb", "deploy", 64, length) for _ in range(2)]
+    try:
+        alone = {}
+        for seed in seeds:
+            actions = []
+            original_act = adapter.act
+
+            def act(obs, task, actions=actions):
+                actions.append(original_act(obs, task))
+                return actions[-1]
+
+            adapter.act = act
+            try:
+                run_takeover_episode(envs[0], adapter, seed, GateConfig(max_takeovers=0))
+            finally:
+                adapter.act = original_act
+            alone[seed] = np.stack(actions)
+        batched: dict[int, list] = {s: [] for s in seeds}
+        stats = run_episode_wave(envs, adapter, seeds[:2], on_action=lambda s, a: batched[s].append(a))
+        stats += run_episode_wave(envs, adapter, seeds[2:], on_action=lambda s, a: batched[s].append(a))
+        result = evaluate_batched(adapter, "usb", seeds, envs)
+    finally:
+        for env in envs:
+            env.close()
+    assert [s.seed for s in stats] == seeds
+    assert not np.allclose(alone[seeds[0]], alone[seeds[1]], atol=1e-3)  # the comparison is not vacuous
+    assert all(s.steps == length for s in stats)  # a random scorer on a random base never inserts in 12 steps
+    for seed in seeds:
+        assert np.stack(batched[seed]).shape == alone[seed].shape == (length, 4)
+        np.testing.assert_allclose(np.stack(batched[seed]), alone[seed], atol=1e-4)
+    assert result["episodes"] == 3 and result["seeds"] == seeds and result["batch_size"] == 2
+    assert result["success_rate"] == 0.0

@@ -270,18 +270,20 @@ class Benchmark:
     def evaluate(self, task: str, model: StageResult, label: str, purpose: str, n_episodes: int,
                  overrides: dict | None = None) -> StageResult:
         """Success on `n_episodes` seeds of `purpose` (validation or evaluation) with config `overrides`."""
+        from lerobot_prefflow.sim.evaluation import evaluate_batched
         from lerobot_prefflow.sim.recording import make_env
-        from lerobot_prefflow.sim.takeovers import LeRobotPolicyAdapter, env_config_for, evaluate
+        from lerobot_prefflow.sim.seeds import episode_seeds
+        from lerobot_prefflow.sim.takeovers import LeRobotPolicyAdapter, env_config_for
 
         p = self.preset
         overrides = overrides or {}
+        batch_size = max(1, min(p.eval_batch_size, n_episodes))
         inputs = {"model": model.key, "deploy": deploy_fingerprint(task), "purpose": purpose, "episodes": n_episodes,
-                  "overrides": overrides,
-                  "episode_length": p.episode_length}
+                  "overrides": overrides, "episode_length": p.episode_length, "batch_size": batch_size}
         tag = "_".join(f"{k}{v}" for k, v in sorted(overrides.items())) or "default"
 
         def build(tmp: Path) -> dict:
-            env = make_env(task, "deploy", p.image_size, p.episode_length)
+            envs = [make_env(task, "deploy", p.image_size, p.episode_length) for _ in range(batch_size)]
             try:
                 adapter = LeRobotPolicyAdapter(model.path / "model", env_config_for(task, "deploy", p.image_size,
                                                                                      p.episode_length))
@@ -289,11 +291,12 @@ class Benchmark:
                     setattr(adapter.policy.config, k, v)
                 grad_norms = _GradNormRecorder(adapter.policy)
                 start = time.time()
-                result = evaluate(adapter, task, n_episodes, split="deploy", purpose=purpose, env=env)
+                result = evaluate_batched(adapter, task, episode_seeds(purpose, n_episodes), envs)
                 result["wall_s"] = round(time.time() - start, 1)
                 result["grad_norm_per_flow_step"] = grad_norms.mean_per_step()
             finally:
-                env.close()
+                for env in envs:
+                    env.close()
             (tmp / "result.json").write_text(json.dumps(result, indent=2))
             return {"success_rate": result["success_rate"], "successes": int(sum(result["successes"])),
                     "episodes": n_episodes}
@@ -314,8 +317,8 @@ class _GradNormRecorder:
         def wrapped(*args, **kwargs):
             out = original(*args, **kwargs)
             stats = getattr(policy, "last_guidance_stats", None)
-            if stats is not None and stats.grad_norms:
-                self.per_step.append([float(g.nanmean()) for g in stats.grad_norms])
+            if stats is not None and stats.grad_norms:  # per-episode norms, so batched chunks weigh per episode
+                self.per_step.append([g.detach().flatten().float() for g in stats.grad_norms])
             return out
 
         policy.predict_action_chunk = wrapped
@@ -323,8 +326,10 @@ class _GradNormRecorder:
     def mean_per_step(self) -> list[float] | None:
         if not self.per_step:
             return None
+        import torch
+
         steps = len(self.per_step[0])
-        return [sum(c[i] for c in self.per_step) / len(self.per_step) for i in range(steps)]
+        return [float(torch.cat([c[i] for c in self.per_step]).nanmean()) for i in range(steps)]
 
 
 def deploy_fingerprint(task: str) -> str:

@@ -32,6 +32,9 @@ class Preset:
     # validation seeds (docs/results.md §2e): with 3 steps the frozen velocity field undoes the guidance of the
     # first steps; with 1 the one guided step acts on the clean estimate whole.
     flow_steps: int = 1
+    # Evaluation episodes stepped together, one batched policy call per chunk (sim/evaluation.py): each episode
+    # keeps its own noise seed, so outcomes match one-at-a-time evaluation; 2.8x faster at 10 on 2 cores.
+    eval_batch_size: int = 10
     extra: dict = field(default_factory=dict)
 
     def to_dict(self) -> dict:

@@ -123,13 +123,27 @@ def cmd_evaluate(args) -> int:
     from lerobot_prefflow.sim.recording import make_env
     from lerobot_prefflow.sim.takeovers import evaluate
 
-    env = make_env(args.task, args.split, args.image_size, args.episode_length)
+    if args.batch_size < 1:
+        sys.exit(f"error: --batch-size must be at least 1 (got {args.batch_size})")
+    if args.batch_size > 1 and (args.takeovers or args.scripted_policy_bias is not None):
+        sys.exit("error: --batch-size > 1 runs a LeRobot policy without takeovers; drop --takeovers and "
+                 "--scripted-policy-bias, or use --batch-size=1")
+    envs = [make_env(args.task, args.split, args.image_size, args.episode_length)
+            for _ in range(min(args.batch_size, args.episodes))]
     try:
-        policy = _make_policy(args, env)
-        res = evaluate(policy, args.task, args.episodes, split=args.split, purpose=args.purpose,
-                       seed_offset=args.seed_offset, takeovers=args.takeovers, env=env)
+        policy = _make_policy(args, envs[0])
+        if len(envs) > 1:
+            from lerobot_prefflow.sim.evaluation import evaluate_batched
+            from lerobot_prefflow.sim.seeds import episode_seeds
+
+            res = evaluate_batched(policy, args.task, episode_seeds(args.purpose, args.episodes, args.seed_offset),
+                                   envs)
+        else:
+            res = evaluate(policy, args.task, args.episodes, split=args.split, purpose=args.purpose,
+                           seed_offset=args.seed_offset, takeovers=args.takeovers, env=envs[0])
     finally:
-        env.close()
+        for env in envs:
+            env.close()
     print(json.dumps({k: v for k, v in res.items() if k not in ("seeds", "successes")}, indent=2))
     if args.json:
         Path(args.json).write_text(json.dumps(res, indent=2))
@@ -249,6 +263,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--purpose", default="evaluation", choices=("validation", "evaluation"),
                    help="seed range (default: evaluation)")
     p.add_argument("--takeovers", action="store_true", help="keep the takeover gate active")
+    p.add_argument("--batch-size", type=int, default=1,
+                   help="episodes stepped together with one batched policy call per chunk (default: 1); each "
+                        "episode keeps its own noise seed, so the outcomes match --batch-size=1")
     p.add_argument("--json", default=None, help="also write the result here")
     _add_policy(p, required=True)
     p.set_defaults(func=cmd_evaluate)

@@ -257,6 +257,44 @@ class LeRobotPolicyAdapter:
         action = self.env_postprocessor({ACTION: action})[ACTION]
         return action.to("cpu").numpy().reshape(-1, 4)[0]
 
+    def noise_shape(self) -> tuple[int, ...]:
+        """Shape of one episode's initial flow noise per chunk, as the policy itself would draw it."""
+        cfg = self.policy.config
+        if getattr(self.policy, "name", None) == "prefflow":
+            backbone = self.policy.backbone
+            candidates = cfg.rerank_candidates if cfg.inference_mode == "rerank" else 1
+            return (candidates, backbone.chunk_size, backbone.padded_action_dim)
+        return (1, cfg.chunk_size, cfg.max_action_dim)
+
+    def act_chunks(self, observations: Sequence[dict], task: str, generators: Sequence) -> np.ndarray:
+        """The next `n_action_steps` env actions of several episodes, in one batched policy call.
+
+        Episode i's flow noise comes from `generators[i]`, drawn as `act` draws it from the global generator, so a
+        batch reproduces one-at-a-time episodes up to floating-point batching effects. Returns (B, n_action_steps, 4).
+        """
+        import torch
+        from lerobot.envs import preprocess_observation
+        from lerobot.utils.constants import ACTION
+
+        batch = {"agent_pos": np.stack([np.asarray(o["agent_pos"]) for o in observations])}
+        if "pixels" in observations[0]:
+            batch["pixels"] = {k: np.stack([np.asarray(o["pixels"][k]) for o in observations])
+                               for k in observations[0]["pixels"]}
+        observation = preprocess_observation(batch)
+        observation["task"] = [task] * len(observations)
+        observation = self.preprocessor(self.env_preprocessor(observation))
+        shape = self.noise_shape()
+        # The same draw as lerobot.policies.common.flow_matching.sample_noise, from each episode's own generator.
+        noise = torch.cat([torch.normal(0.0, 1.0, size=shape, generator=g, dtype=torch.float32)
+                           for g in generators]).to(self.policy.config.device)
+        with torch.inference_mode():
+            chunk = self.policy.predict_action_chunk(observation, noise=noise)[:, : self.policy.config.n_action_steps]
+        steps = []
+        for k in range(chunk.shape[1]):
+            action = self.env_postprocessor({ACTION: self.postprocessor(chunk[:, k])})[ACTION]
+            steps.append(action.to("cpu").numpy().reshape(len(observations), -1))
+        return np.stack(steps, axis=1)
+
 
 def env_config_for(task: str, split: str = "deploy", image_size: int = 64, episode_length: int | None = None):
     from lerobot_prefflow.sim.configuration import PrefFlowInsertionEnvConfig

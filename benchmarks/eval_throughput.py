@@ -1,0 +1,69 @@
+"""Simulated evaluation: episodes/s one at a time (`takeovers.evaluate`) against batched waves (`evaluate_batched`).
+
+    python benchmarks/eval_throughput.py --model <checkpoint dir> [--task charger] [--episodes 20]
+        [--batch-sizes 5,10] [--guidance-weight 0.5] [--mode guided]
+
+`--model` is any checkpoint the benchmark deploys (a `pi05_small` base or a `prefflow` scorer); both runs use the
+same validation seeds, so the success counts must agree too.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+from common import print_table
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--model", required=True, help="a deployed checkpoint folder (pretrained_model)")
+    parser.add_argument("--task", default="charger")
+    parser.add_argument("--episodes", type=int, default=20)
+    parser.add_argument("--batch-sizes", default="5,10")
+    parser.add_argument("--mode", default=None, help="prefflow inference_mode (base, guided, rerank)")
+    parser.add_argument("--guidance-weight", type=float, default=None)
+    parser.add_argument("--json", default=None)
+    args = parser.parse_args()
+
+    from lerobot_prefflow.sim.evaluation import evaluate_batched
+    from lerobot_prefflow.sim.recording import make_env
+    from lerobot_prefflow.sim.seeds import episode_seeds
+    from lerobot_prefflow.sim.takeovers import LeRobotPolicyAdapter, env_config_for, evaluate
+
+    adapter = LeRobotPolicyAdapter(args.model, env_config_for(args.task, "deploy"))
+    if args.mode is not None:
+        adapter.policy.config.inference_mode = args.mode
+    if args.guidance_weight is not None:
+        adapter.policy.config.guidance_weight = args.guidance_weight
+    seeds = episode_seeds("validation", args.episodes)
+    rows, results = [], {}
+    env = make_env(args.task, "deploy")
+    start = time.perf_counter()
+    seq = evaluate(adapter, args.task, args.episodes, purpose="validation", env=env)
+    seq_s = time.perf_counter() - start
+    env.close()
+    results["1"] = {"seconds": seq_s, "successes": int(sum(seq["successes"]))}
+    rows.append(["1 (one at a time)", f"{seq_s:.1f}", f"{args.episodes / seq_s:.2f}", "1.00",
+                 str(results["1"]["successes"])])
+    for bs in map(int, args.batch_sizes.split(",")):
+        envs = [make_env(args.task, "deploy") for _ in range(bs)]
+        start = time.perf_counter()
+        res = evaluate_batched(adapter, args.task, seeds, envs)
+        secs = time.perf_counter() - start
+        for e in envs:
+            e.close()
+        same = sum(a == b for a, b in zip(res["successes"], seq["successes"], strict=True))
+        results[str(bs)] = {"seconds": secs, "successes": int(sum(res["successes"])), "same_outcome": same}
+        rows.append([str(bs), f"{secs:.1f}", f"{args.episodes / secs:.2f}", f"{seq_s / secs:.2f}",
+                     f"{results[str(bs)]['successes']} ({same}/{args.episodes} episodes same outcome)"])
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(results, f, indent=2)
+    print_table(f"{args.task}, {args.episodes} validation episodes",
+                ["batch", "seconds", "episodes/s", "speed-up", "successes"], rows)
+
+
+if __name__ == "__main__":
+    main()
