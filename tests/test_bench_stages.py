@@ -77,3 +77,23 @@ def test_an_interrupted_stage_leaves_no_result_that_looks_complete(tmp_path):
     assert not (tmp_path / "s" / "stage.json").exists()
     resumed = run_stage("s", tmp_path / "s", {"a": 1}, lambda tmp: {"ok": True})
     assert not resumed.skipped and resumed.info["ok"] and not (tmp_path / "s" / "half.txt").exists()
+
+
+def test_seed_flag_sets_the_training_seed_and_its_own_workdir(tmp_path, monkeypatch, capsys):
+    from lerobot_prefflow.experiments import bench
+
+    monkeypatch.chdir(tmp_path)
+    seen = {}
+
+    def fake_run_task(b, task, until):
+        seen.update(seeds=b.preset.training_seeds, workdir=b.workdir, until=until)
+        return {}
+
+    monkeypatch.setattr(bench, "run_task", fake_run_task)
+    assert bench.main(["--preset=quick", "--seed=3", "--stage=demos"]) == 0
+    assert seen == {"seeds": (3,), "workdir": (tmp_path / "outputs" / "bench" / "quick_seed3").resolve(),
+                    "until": "demos"}
+    with pytest.raises(SystemExit) as exc:
+        bench.main(["--preset=quick", "--seed=-1"])
+    assert exc.value.code == 2
+    assert "--seed -1" in capsys.readouterr().err

@@ -236,6 +236,9 @@ def main(argv: list[str] | None = None) -> int:
                         help="where every stage caches its output (default: outputs/bench/<preset>)")
     parser.add_argument("--tasks", default=None,
                         help=f"comma-separated tasks instead of the preset's (any of {', '.join(TASKS)})")
+    parser.add_argument("--seed", type=int, default=None,
+                        help="training seed of the base, scorers and baselines instead of the preset's "
+                             "(default workdir: outputs/bench/<preset>_seed<N>, so seeds never share stage folders)")
     parser.add_argument("--stage", choices=STAGES, default="report",
                         help="run the pipeline up to and including this stage (default: everything)")
     parser.add_argument("--force", default="", help="comma-separated stage names to rebuild even if cached")
@@ -251,7 +254,13 @@ def main(argv: list[str] | None = None) -> int:
         if unknown:
             parser.error(f"--tasks {sorted(unknown)}: unknown task; choose from {', '.join(TASKS)}")
         preset = Preset(**{**preset.to_dict(), "tasks": tuple(args.tasks.split(","))})
-    workdir = args.workdir or Path("outputs") / "bench" / preset.name
+    run_name = preset.name
+    if args.seed is not None:
+        if args.seed < 0:
+            parser.error(f"--seed {args.seed}: a training seed is a non-negative integer")
+        preset = Preset(**{**preset.to_dict(), "training_seeds": (args.seed,)})
+        run_name = f"{preset.name}_seed{args.seed}"
+    workdir = args.workdir or Path("outputs") / "bench" / run_name
     bench = Benchmark(preset, workdir, force=tuple(s for s in args.force.split(",") if s))
     per_task = {}
     for task in preset.tasks:
@@ -262,7 +271,7 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     results = aggregate(preset, per_task)
     results["compute"] = compute_summary(bench.stage_seconds)
-    docs = args.docs or (Path("docs") / "paper" if preset.name == "paper" else workdir / "docs")
+    docs = args.docs or (Path("docs") / run_name if preset.name == "paper" else workdir / "docs")
     (docs / "videos").mkdir(parents=True, exist_ok=True)
     copied = []
     for video in results["videos"]:  # small mp4s, kept beside the results so they can be committed
