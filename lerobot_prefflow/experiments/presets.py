@@ -49,7 +49,8 @@ PRESETS: dict[str, Preset] = {
         guidance_grid=(0.5, 2.0), data_sizes=(0, 2, 4), episode_length=60, gate_drift_after=20, latency_repeats=5,
     ),
     # The paper's protocol (50 demos, 50 takeover episodes, 50 trials per task and method). On 2 CPU cores its
-    # stages took 3.85 h for three of the four tasks (docs/paper/results.md, "Compute").
+    # recorded stage times add up to 4.70 h for the four tasks, many built while sharing the cores; about 3.0 h
+    # with the cores to itself, estimated from the same records (docs/results.md §0, "Compute").
     "paper": Preset(
         name="paper", tasks=("ethernet", "usb", "sata", "charger"), demos=50, base_steps=1500, base_batch=32,
         takeover_episodes=50, failed_rollouts=50, scorer_steps=600, scorer_batch=32, bc_steps=400,
