@@ -72,6 +72,12 @@ def test_results_have_every_table(quick_run):
         entry = methods[key]["usb"]
         assert entry["episodes"] == 2 and 0 <= entry["successes"] <= 2
     assert results["data_curve"]["sizes"] == [0, 2, 4]
+    lam = results["chosen_lambda"]["usb"]
+    for variant, lam_v in results["adjusted_lambda"]["usb"].items():  # the best λ ≤ the full model's
+        assert lam_v in (0.5, 2.0) and lam_v <= lam
+        if lam_v == lam:  # the same trials as the fixed row, not a second run of them
+            assert methods[f"{variant}@adjusted"] == methods[f"{variant}@fixed"]
+    assert "Adjusted λ per task" in md
     assert results["latency"]["guided_over_base"] > 0
     assert (docs / "figures" / "data_size.png").stat().st_size > 1000
     assert (docs / "figures" / "grad_norm_per_flow_step.png").stat().st_size > 1000

@@ -100,7 +100,11 @@ def run_task(bench: Benchmark, task: str, until: str) -> dict:
     for variant in ("no_cap", "no_zero", "pref_only") if p.ablations else ():
         report(f"{variant}@fixed", scorers[variant], {"guidance_weight": lam}, label=f"{variant}_fixed")
         lam_v, _ = choose_lambda(bench, task, scorers[variant], variant, [g for g in grid if g <= lam])
-        report(f"{variant}@adjusted", scorers[variant], {"guidance_weight": lam_v}, label=f"{variant}_adjusted")
+        out.setdefault("adjusted_lambda", {})[variant] = lam_v
+        if lam_v == lam:  # the same scorer, λ and seeds as the fixed row: reuse it rather than rerun it
+            m[f"{variant}@adjusted"] = m[f"{variant}@fixed"]
+        else:
+            report(f"{variant}@adjusted", scorers[variant], {"guidance_weight": lam_v}, label=f"{variant}_adjusted")
     for variant in ("temporal_sa", "random_labels", "prefix_embeddings") if p.ablations else ():
         report(variant, scorers[variant], {"guidance_weight": lam})
     if p.ablations:
@@ -209,6 +213,7 @@ def aggregate(preset: Preset, per_task: dict[str, dict]) -> dict:
     return {
         "preset": preset.to_dict(), "tasks": tasks, "machine": machine_description(), "methods": methods,
         "chosen_lambda": {t: per_task[t].get("chosen_lambda") for t in tasks},
+        "adjusted_lambda": {t: per_task[t].get("adjusted_lambda") for t in tasks},
         "validation_sweeps": {t: per_task[t].get("validation_sweep") for t in tasks},
         "data_curve": {"sizes": sizes, "mean_success": curve}, "grad_norms": grad,
         "latency": first.get("latency", {}), "latency_task": tasks[0],

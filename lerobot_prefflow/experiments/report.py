@@ -79,6 +79,11 @@ def write_report(results: dict, out_md: Path, out_json: Path, figures_dir: Path,
         adjusted = r.get(key if key == "prefflow" else f"{key}@adjusted", {})
         md.append(f"| {label} | {_fmt(mean_rate([fixed.get(t) for t in tasks]))} | "
                   f"{_fmt(mean_rate([adjusted.get(t) for t in tasks]))} |")
+    adjusted_lambda = results.get("adjusted_lambda") or {}
+    if any(adjusted_lambda.values()):
+        md += ["", "Adjusted λ per task (an adjusted row at the full model's λ reuses the fixed row's trials): "
+               + "; ".join(f"{t}: " + ", ".join(f"{v} {lam}" for v, lam in (adjusted_lambda.get(t) or {}).items())
+                           for t in tasks)]
     md += ["", "## Table III: architecture ablation", ""]
     md += table([("Cross-attention + temporal self-attention", r.get("temporal_sa", {})),
                  ("Per-step cross-attention (ours)", r.get("prefflow", {}))], tasks)
