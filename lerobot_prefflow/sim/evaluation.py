@@ -51,14 +51,10 @@ def run_episode_wave(envs: list, policy: LeRobotPolicyAdapter, seeds: list[int],
     return [results[i] for i in range(len(seeds))]
 
 
-def evaluate_batched(policy: LeRobotPolicyAdapter, task: str, seeds: list[int], envs: list,
-                     progress: Callable[[EpisodeStats], None] | None = None) -> dict:
+def evaluate_batched(policy: LeRobotPolicyAdapter, task: str, seeds: list[int], envs: list) -> dict:
     """Success rate of `policy` on `seeds`, `len(envs)` episodes at a time; the result has `evaluate`'s keys."""
     stats: list[EpisodeStats] = []
     for start in range(0, len(seeds), len(envs)):
-        for st in run_episode_wave(envs, policy, seeds[start:start + len(envs)]):
-            stats.append(st)
-            if progress is not None:
-                progress(st)
+        stats += run_episode_wave(envs, policy, seeds[start:start + len(envs)])
     return {**summarize(stats), "task": task, "split": envs[0].unwrapped.split, "seeds": [s.seed for s in stats],
             "successes": [s.success for s in stats], "batch_size": len(envs)}

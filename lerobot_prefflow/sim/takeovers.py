@@ -239,23 +239,32 @@ class LeRobotPolicyAdapter:
 
         torch.manual_seed(seed)
 
-    def act(self, obs: dict, task: str) -> np.ndarray:
-        import torch
+    def _policy_batch(self, observations: Sequence[dict], task: str) -> dict:
+        """Env observations stacked into one batch and run through the env's and the policy's preprocessors."""
         from lerobot.envs import preprocess_observation
+
+        batch = {"agent_pos": np.stack([np.asarray(o["agent_pos"]) for o in observations])}
+        if "pixels" in observations[0]:
+            batch["pixels"] = {k: np.stack([np.asarray(o["pixels"][k]) for o in observations])
+                               for k in observations[0]["pixels"]}
+        observation = preprocess_observation(batch)
+        observation["task"] = [task] * len(observations)
+        return self.preprocessor(self.env_preprocessor(observation))
+
+    def _env_action(self, action) -> np.ndarray:
+        """A normalised (B, A) policy action → the (B, 4) env action, through both postprocessors."""
         from lerobot.utils.constants import ACTION
 
-        batch = {"agent_pos": np.asarray(obs["agent_pos"])[None]}
-        if "pixels" in obs:
-            batch["pixels"] = {k: np.asarray(v)[None] for k, v in obs["pixels"].items()}
-        observation = preprocess_observation(batch)
-        observation["task"] = [task]
-        observation = self.env_preprocessor(observation)
-        observation = self.preprocessor(observation)
+        action = self.env_postprocessor({ACTION: self.postprocessor(action)})[ACTION]
+        return action.to("cpu").numpy().reshape(action.shape[0], -1)
+
+    def act(self, obs: dict, task: str) -> np.ndarray:
+        import torch
+
+        observation = self._policy_batch([obs], task)
         with torch.inference_mode():
             action = self.policy.select_action(observation)
-        action = self.postprocessor(action)
-        action = self.env_postprocessor({ACTION: action})[ACTION]
-        return action.to("cpu").numpy().reshape(-1, 4)[0]
+        return self._env_action(action)[0]
 
     def noise_shape(self) -> tuple[int, ...]:
         """Shape of one episode's initial flow noise per chunk, as the policy itself would draw it."""
@@ -273,27 +282,15 @@ class LeRobotPolicyAdapter:
         batch reproduces one-at-a-time episodes up to floating-point batching effects. Returns (B, n_action_steps, 4).
         """
         import torch
-        from lerobot.envs import preprocess_observation
-        from lerobot.utils.constants import ACTION
 
-        batch = {"agent_pos": np.stack([np.asarray(o["agent_pos"]) for o in observations])}
-        if "pixels" in observations[0]:
-            batch["pixels"] = {k: np.stack([np.asarray(o["pixels"][k]) for o in observations])
-                               for k in observations[0]["pixels"]}
-        observation = preprocess_observation(batch)
-        observation["task"] = [task] * len(observations)
-        observation = self.preprocessor(self.env_preprocessor(observation))
+        observation = self._policy_batch(observations, task)
         shape = self.noise_shape()
         # The same draw as lerobot.policies.common.flow_matching.sample_noise, from each episode's own generator.
         noise = torch.cat([torch.normal(0.0, 1.0, size=shape, generator=g, dtype=torch.float32)
                            for g in generators]).to(self.policy.config.device)
         with torch.inference_mode():
             chunk = self.policy.predict_action_chunk(observation, noise=noise)[:, : self.policy.config.n_action_steps]
-        steps = []
-        for k in range(chunk.shape[1]):
-            action = self.env_postprocessor({ACTION: self.postprocessor(chunk[:, k])})[ACTION]
-            steps.append(action.to("cpu").numpy().reshape(len(observations), -1))
-        return np.stack(steps, axis=1)
+        return np.stack([self._env_action(chunk[:, k]) for k in range(chunk.shape[1])], axis=1)
 
 
 def env_config_for(task: str, split: str = "deploy", image_size: int = 64, episode_length: int | None = None):
