@@ -97,3 +97,45 @@ def test_seed_flag_sets_the_training_seed_and_its_own_workdir(tmp_path, monkeypa
         bench.main(["--preset=quick", "--seed=-1"])
     assert exc.value.code == 2
     assert "--seed -1" in capsys.readouterr().err
+
+
+def test_jobs_build_tasks_in_worker_processes_then_read_them_from_the_cache(tmp_path):
+    from lerobot_prefflow.experiments import bench
+
+    args = ["--preset=quick", "--tasks=usb,sata", "--jobs=2", "--stage=demos", f"--workdir={tmp_path}"]
+    assert bench.main(args) == 0
+    for task in ("usb", "sata"):
+        record = json.loads((tmp_path / task / "demos" / "stage.json").read_text())
+        assert record["info"]["episodes"] == 4
+    assert bench.main(args) == 0  # the second run builds nothing
+    runs = [json.loads(line) for line in (tmp_path / "invocations.jsonl").read_text().splitlines()]
+    assert [(r["jobs"], r["stages_built"]) for r in runs] == [(2, 2), (2, 0)]
+    assert all(r["wall_seconds"] > 0 for r in runs)
+
+
+def test_a_worker_records_video_with_forked_encoders_and_its_share_of_the_cores(tmp_path, monkeypatch):
+    """A spawned worker would otherwise hand "spawn" to LeRobot's per-episode encoding pools (re-importing all)."""
+    import multiprocessing
+    import os
+
+    import torch
+
+    from lerobot_prefflow.experiments import bench
+
+    seen = {}
+
+    def fake_run_task(b, task, until, measure_latency_now=True):
+        seen.update(start=multiprocessing.get_start_method(), threads=torch.get_num_threads(),
+                    omp=os.environ["OMP_NUM_THREADS"], latency=measure_latency_now, task=task)
+        return {}
+
+    monkeypatch.setattr(bench, "run_task", fake_run_task)
+    monkeypatch.setattr(multiprocessing, "set_start_method", lambda method, force=False: seen.update(set=method))
+    monkeypatch.setattr(multiprocessing, "get_start_method", lambda: seen.get("set"))
+    before = torch.get_num_threads()
+    monkeypatch.setenv("OMP_NUM_THREADS", "")
+    try:
+        bench._build_task_in_worker(bench.PRESETS["quick"], tmp_path, (), "usb", "demos", threads=1)
+    finally:
+        torch.set_num_threads(before)
+    assert seen == {"set": "fork", "start": "fork", "threads": 1, "omp": "1", "latency": False, "task": "usb"}

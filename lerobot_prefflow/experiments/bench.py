@@ -3,6 +3,7 @@
     prefflow-bench --preset=quick                 # minutes: every stage and table at toy sizes
     prefflow-bench --preset=paper                 # the paper's protocol on the four simulated tasks
     prefflow-bench --preset=paper --tasks=usb --stage=base   # one stage alone (its inputs are built if missing)
+    prefflow-bench --preset=paper --jobs=2        # two tasks at a time, one core each (faster on small CPUs)
 
 Every stage caches its output under `--workdir` and is skipped when its inputs are unchanged; rerunning after an
 interruption resumes where it stopped.
@@ -13,6 +14,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 import shlex
 import shutil
 import statistics
@@ -42,7 +44,7 @@ def choose_lambda(bench: Benchmark, task: str, model, label: str, grid: list[flo
     return best[2], {lam: s for s, _, lam in scores}
 
 
-def run_task(bench: Benchmark, task: str, until: str) -> dict:
+def run_task(bench: Benchmark, task: str, until: str, measure_latency_now: bool = True) -> dict:
     p = bench.preset
     seed = p.training_seeds[0]
     out: dict = {"methods": {}, "grad_norms": {}, "data": {}}
@@ -118,7 +120,8 @@ def run_task(bench: Benchmark, task: str, until: str) -> dict:
         else:
             curve[size] = report(f"data{size}", subsets[size], {"guidance_weight": lam})
     out["data_curve"] = curve
-    out["latency"] = measure_latency(bench, task, scorers["full"], lam)
+    if measure_latency_now:
+        out["latency"] = measure_latency(bench, task, scorers["full"], lam)
     out["videos"] = record_videos(bench, task, base, scorers["full"], lam)
     return out
 
@@ -193,6 +196,67 @@ def record_videos(bench: Benchmark, task: str, base, scorer, lam: float) -> list
     return paths
 
 
+def usable_cores() -> int:
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+
+
+def _build_task_in_worker(preset: Preset, workdir: Path, force: tuple[str, ...], task: str, until: str,
+                          threads: int) -> dict:
+    """One task's stages in a `--jobs` worker process, on `threads` cores; the results stay in the stage caches.
+
+    Most stages are many small ops (the scorer, one env step at a time) that a second thread barely speeds up, so
+    two tasks at one thread each finish in about half the time of one task after the other at two threads.
+    """
+    import multiprocessing
+
+    # A spawned worker inherits "spawn" as its default start method; LeRobot's per-episode video encoding pool
+    # would then re-import everything for every episode (3 s of recording became 130 s). Fork, as a plain run does.
+    if "fork" in multiprocessing.get_all_start_methods():
+        multiprocessing.set_start_method("fork", force=True)
+    for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS"):  # for lerobot-train and the other subprocesses
+        os.environ[var] = str(threads)
+    import torch
+
+    torch.set_num_threads(threads)
+    logging.basicConfig(level=logging.INFO, format=f"%(asctime)s [{task}] %(name)s: %(message)s", force=True)
+    bench = Benchmark(preset, workdir, force=force)
+    run_task(bench, task, until, measure_latency_now=False)  # latency is measured later, with the cores free
+    return bench.stage_seconds
+
+
+def build_tasks_in_parallel(preset: Preset, workdir: Path, force: tuple[str, ...], until: str, jobs: int) -> dict:
+    """Build every task's stages in `jobs` worker processes (a task per worker at a time); returns what they built."""
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
+    threads = max(1, usable_cores() // jobs)
+    logger.info("building %d tasks in %d worker processes, %d thread(s) each", len(preset.tasks), jobs, threads)
+    built: dict[str, dict] = {}
+    failures = []
+    with ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
+        futures = {pool.submit(_build_task_in_worker, preset, workdir, force, task, until, threads): task
+                   for task in preset.tasks}
+        for future in as_completed(futures):
+            try:
+                built.update(future.result())
+                logger.info("task %s: every stage built", futures[future])
+            except Exception as err:  # the other tasks go on; their finished stages stay cached
+                failures.append(f"{futures[future]}: {err}")
+    if failures:
+        raise RuntimeError("prefflow-bench: a task failed (finished stages are cached; rerun the same command to "
+                           "resume):\n" + "\n".join(failures))
+    return built
+
+
+def record_invocation(workdir: Path, entry: dict) -> list[dict]:
+    """Append this invocation's wall time to `workdir/invocations.jsonl`; returns every recorded invocation."""
+    log = Path(workdir) / "invocations.jsonl"
+    log.parent.mkdir(parents=True, exist_ok=True)
+    with open(log, "a") as f:
+        f.write(json.dumps(entry) + "\n")
+    return [json.loads(line) for line in log.read_text().splitlines() if line.strip()]
+
+
 def aggregate(preset: Preset, per_task: dict[str, dict]) -> dict:
     tasks = list(per_task)
     methods: dict = {}
@@ -246,6 +310,9 @@ def main(argv: list[str] | None = None) -> int:
                              "(default workdir: outputs/bench/<preset>_seed<N>, so seeds never share stage folders)")
     parser.add_argument("--stage", choices=STAGES, default="report",
                         help="run the pipeline up to and including this stage (default: everything)")
+    parser.add_argument("--jobs", type=int, default=1,
+                        help="tasks built at the same time, each in its own process with an equal share of the "
+                             "cores (default: 1). On 2 cores, --jobs=2 roughly halves the paper preset's time")
     parser.add_argument("--force", default="", help="comma-separated stage names to rebuild even if cached")
     parser.add_argument("--docs", type=Path, default=None,
                         help="where results.md, results.json and figures go (default: docs/paper/ for paper, "
@@ -265,17 +332,34 @@ def main(argv: list[str] | None = None) -> int:
             parser.error(f"--seed {args.seed}: a training seed is a non-negative integer")
         preset = Preset(**{**preset.to_dict(), "training_seeds": (args.seed,)})
         run_name = f"{preset.name}_seed{args.seed}"
+    if args.jobs < 1:
+        parser.error(f"--jobs {args.jobs}: give at least 1")
     workdir = args.workdir or Path("outputs") / "bench" / run_name
-    bench = Benchmark(preset, workdir, force=tuple(s for s in args.force.split(",") if s))
+    force = tuple(s for s in args.force.split(",") if s)
+    until = "evaluations" if args.stage == "report" else args.stage
+    started = time.time()
+    built_by_workers: dict[str, dict] = {}
+    if args.jobs > 1 and len(preset.tasks) > 1:
+        built_by_workers = build_tasks_in_parallel(preset, workdir, force, until, min(args.jobs, len(preset.tasks)))
+        force = ()  # the workers rebuilt the forced stages; below every stage is read from its cache
+    bench = Benchmark(preset, workdir, force=force)
     per_task = {}
     for task in preset.tasks:
         logger.info("=== task %s ===", task)
-        per_task[task] = run_task(bench, task, "evaluations" if args.stage == "report" else args.stage)
+        per_task[task] = run_task(bench, task, until)
+    for path, record in built_by_workers.items():
+        bench.stage_seconds[path] = record
+    built = sum(not r["cached"] for r in bench.stage_seconds.values())
+    invocations = record_invocation(workdir, {
+        "command": "prefflow-bench " + " ".join(shlex.quote(a) for a in (argv if argv is not None else sys.argv[1:])),
+        "started": time.strftime("%Y-%m-%dT%H:%M:%S", time.gmtime(started)), "jobs": args.jobs,
+        "wall_seconds": round(time.time() - started, 1), "stages_built": built})
     if args.stage not in ("evaluations", "report"):
         logger.info("stopped after stage %s; outputs in %s", args.stage, workdir)
         return 0
     results = aggregate(preset, per_task)
     results["compute"] = compute_summary(bench.stage_seconds)
+    results["compute"]["invocations"] = [i for i in invocations if i["stages_built"]]
     docs = args.docs or (Path("docs") / run_name if preset.name == "paper" else workdir / "docs")
     (docs / "videos").mkdir(parents=True, exist_ok=True)
     copied = []
