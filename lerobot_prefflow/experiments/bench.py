@@ -3,7 +3,8 @@
     prefflow-bench --preset=quick                 # minutes: every stage and table at toy sizes
     prefflow-bench --preset=paper                 # the paper's protocol on the four simulated tasks
     prefflow-bench --preset=paper --tasks=usb --stage=base   # one stage alone (its inputs are built if missing)
-    prefflow-bench --preset=paper --jobs=2        # two tasks at a time, one core each (faster on small CPUs)
+    prefflow-bench --preset=paper --jobs=1        # one task after the other (default: tasks in parallel, a
+                                                  # process each with an equal share of the cores)
 
 Every stage caches its output under `--workdir` and is skipped when its inputs are unchanged; rerunning after an
 interruption resumes where it stopped.
@@ -310,9 +311,11 @@ def main(argv: list[str] | None = None) -> int:
                              "(default workdir: outputs/bench/<preset>_seed<N>, so seeds never share stage folders)")
     parser.add_argument("--stage", choices=STAGES, default="report",
                         help="run the pipeline up to and including this stage (default: everything)")
-    parser.add_argument("--jobs", type=int, default=1,
+    parser.add_argument("--jobs", type=int, default=None,
                         help="tasks built at the same time, each in its own process with an equal share of the "
-                             "cores (default: 1). On 2 cores, --jobs=2 roughly halves the paper preset's time")
+                             "cores (default: as many as there are tasks and cores). One thread per task is "
+                             "about as fast as two for these small models, so on 2 cores two tasks at a time take "
+                             "about half as long as one after the other; --jobs=1 builds them in turn")
     parser.add_argument("--force", default="", help="comma-separated stage names to rebuild even if cached")
     parser.add_argument("--docs", type=Path, default=None,
                         help="where results.md, results.json and figures go (default: docs/paper/ for paper, "
@@ -332,15 +335,16 @@ def main(argv: list[str] | None = None) -> int:
             parser.error(f"--seed {args.seed}: a training seed is a non-negative integer")
         preset = Preset(**{**preset.to_dict(), "training_seeds": (args.seed,)})
         run_name = f"{preset.name}_seed{args.seed}"
-    if args.jobs < 1:
+    if args.jobs is not None and args.jobs < 1:
         parser.error(f"--jobs {args.jobs}: give at least 1")
+    jobs = min(args.jobs or usable_cores(), len(preset.tasks))
     workdir = args.workdir or Path("outputs") / "bench" / run_name
     force = tuple(s for s in args.force.split(",") if s)
     until = "evaluations" if args.stage == "report" else args.stage
     started = time.time()
     built_by_workers: dict[str, dict] = {}
-    if args.jobs > 1 and len(preset.tasks) > 1:
-        built_by_workers = build_tasks_in_parallel(preset, workdir, force, until, min(args.jobs, len(preset.tasks)))
+    if jobs > 1:
+        built_by_workers = build_tasks_in_parallel(preset, workdir, force, until, jobs)
         force = ()  # the workers rebuilt the forced stages; below every stage is read from its cache
     bench = Benchmark(preset, workdir, force=force)
     per_task = {}
@@ -352,7 +356,7 @@ def main(argv: list[str] | None = None) -> int:
     built = sum(not r["cached"] for r in bench.stage_seconds.values())
     invocations = record_invocation(workdir, {
         "command": "prefflow-bench " + " ".join(shlex.quote(a) for a in (argv if argv is not None else sys.argv[1:])),
-        "started": time.strftime("%Y-%m-%dT%H:%M:%S", time.gmtime(started)), "jobs": args.jobs,
+        "started": time.strftime("%Y-%m-%dT%H:%M:%S", time.gmtime(started)), "jobs": jobs,
         "wall_seconds": round(time.time() - started, 1), "stages_built": built})
     if args.stage not in ("evaluations", "report"):
         logger.info("stopped after stage %s; outputs in %s", args.stage, workdir)
