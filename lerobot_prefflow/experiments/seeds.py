@@ -1,0 +1,143 @@
+"""Combine `prefflow-bench` runs that differ only in their training seed into one table per paper table.
+
+    python -m lerobot_prefflow.experiments.seeds docs/paper/results.json docs/paper_seed1/results.json \\
+        --out docs/paper_seeds.md
+
+Each cell shows every seed's success rate and the pooled rate over all seeds' trials with its 95 % Wilson
+interval; the mean columns average the tasks per seed. A JSON of the combined numbers is written beside the table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from .stats import wilson_interval
+
+# (table, row key, label) in the paper's order; rows a run does not have are left out.
+ROWS = [
+    ("Table I", "frozen", "Frozen pi05_small"), ("Table I", "interv_bc", "Intervention BC"),
+    ("Table I", "qgf", "QGF (outcome critic)"), ("Table I", "prefflow", "**PreferenceFlow**"),
+    ("Table II", "no_cap@fixed", "Without gradient cap, fixed λ"),
+    ("Table II", "no_cap@adjusted", "Without gradient cap, adjusted λ"),
+    ("Table II", "no_zero@fixed", "Without zero-gradient, fixed λ"),
+    ("Table II", "no_zero@adjusted", "Without zero-gradient, adjusted λ"),
+    ("Table II", "pref_only@fixed", "Preference loss only, fixed λ"),
+    ("Table II", "pref_only@adjusted", "Preference loss only, adjusted λ"),
+    ("Table III", "temporal_sa", "Cross-attention + temporal self-attention"),
+    ("Table IV", "rerank5", "Preference reranking, 5 samples"),
+    ("Table IV", "random_labels", "Randomised preference labels"),
+    ("Feature source", "prefix_embeddings", "Prefix input embeddings"),
+]
+
+
+def _seed(results: dict) -> int:
+    return results["preset"]["training_seeds"][0]
+
+
+def check_comparable(runs: list[dict]) -> None:
+    """Raise unless the runs share every preset setting but the training seed, and have distinct seeds."""
+    def protocol(run: dict) -> dict:
+        return {k: v for k, v in run["preset"].items() if k not in ("training_seeds", "name")}
+
+    first = protocol(runs[0])
+    for run in runs[1:]:
+        differ = sorted(k for k in set(first) | set(protocol(run)) if first.get(k) != protocol(run).get(k))
+        if differ:
+            raise ValueError(f"runs differ in {differ}, not only in the training seed; combine runs of one preset "
+                             "(prefflow-bench --preset=<p> --seed=<n>)")
+    seeds = [_seed(r) for r in runs]
+    if len(set(seeds)) != len(seeds):
+        raise ValueError(f"training seeds {seeds} repeat; give each seed's results.json once")
+
+
+def combine(runs: list[dict]) -> dict:
+    """method → task → {per_seed: [rates %], pooled: {successes, episodes, rate, ci}}, plus per-seed task means."""
+    check_comparable(runs)
+    tasks = runs[0]["tasks"]
+    methods: dict = {}
+    for _, key, _ in ROWS:
+        if not all(key in run["methods"] for run in runs):
+            continue
+        per_task = {}
+        for task in tasks:
+            cells = [run["methods"][key].get(task) for run in runs]
+            if any(c is None for c in cells):
+                break
+            successes, episodes = sum(c["successes"] for c in cells), sum(c["episodes"] for c in cells)
+            lo, hi = wilson_interval(successes, episodes)
+            per_task[task] = {"per_seed": [100 * c["success_rate"] for c in cells],
+                              "pooled": {"successes": successes, "episodes": episodes,
+                                         "rate": 100 * successes / episodes, "ci": [100 * lo, 100 * hi]}}
+        else:
+            seed_means = [sum(per_task[t]["per_seed"][i] for t in tasks) / len(tasks) for i in range(len(runs))]
+            methods[key] = {"tasks": per_task, "mean_per_seed": seed_means,
+                            "mean": sum(seed_means) / len(seed_means)}
+    return {"seeds": [_seed(r) for r in runs], "tasks": tasks, "methods": methods,
+            "chosen_lambda": {str(_seed(r)): r.get("chosen_lambda") for r in runs},
+            "data_curve": {"sizes": runs[0]["data_curve"]["sizes"],
+                           "mean_success_per_seed": [r["data_curve"]["mean_success"] for r in runs]}}
+
+
+def to_markdown(combined: dict, sources: list[str]) -> str:
+    seeds, tasks = combined["seeds"], combined["tasks"]
+    slash = " / ".join(f"s{s}" for s in seeds)
+    md = [f"# Simulated reproduction over {len(seeds)} training seeds ({', '.join(map(str, seeds))})", "",
+          "Each cell: success % per seed (" + slash + "), then the pooled rate over every seed's trials with its "
+          "95 % Wilson interval. Mean: the task average per seed, then the average over seeds.", "",
+          "Sources: " + ", ".join(f"`{s}`" for s in sources), ""]
+    current = None
+    for table_name, key, label in ROWS:
+        row = combined["methods"].get(key)
+        if row is None:
+            continue
+        if table_name != current:
+            current = table_name
+            md += ["", f"## {table_name}", "", "| Method | " + " | ".join(tasks) + " | Mean per seed | Mean |",
+                   "|" + "---|" * (len(tasks) + 3)]
+        cells = []
+        for task in tasks:
+            c = row["tasks"][task]
+            lo, hi = c["pooled"]["ci"]
+            cells.append(" / ".join(f"{v:.0f}" for v in c["per_seed"])
+                         + f" → {c['pooled']['rate']:.0f} [{lo:.0f}, {hi:.0f}]")
+        md.append(f"| {label} | " + " | ".join(cells) + " | "
+                  + " / ".join(f"{m:.1f}" for m in row["mean_per_seed"]) + f" | {row['mean']:.1f} |")
+    curve = combined["data_curve"]
+    md += ["", "## Data quantity (mean success %)", "", "| takeover episodes | " + " | ".join(map(str, curve["sizes"]))
+           + " |", "|" + "---|" * (len(curve["sizes"]) + 1)]
+    for seed, values in zip(seeds, curve["mean_success_per_seed"]):
+        md.append(f"| seed {seed} | " + " | ".join("—" if v is None else f"{v:.1f}" for v in values) + " |")
+    md += ["", "## Chosen λ per seed", "", "| seed | " + " | ".join(tasks) + " |", "|" + "---|" * (len(tasks) + 1)]
+    for seed, lams in combined["chosen_lambda"].items():
+        md.append(f"| {seed} | " + " | ".join(str((lams or {}).get(t)) for t in tasks) + " |")
+    return "\n".join(md) + "\n"
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m lerobot_prefflow.experiments.seeds", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("results", nargs="+", type=Path, help="results.json of each seed's prefflow-bench run")
+    parser.add_argument("--out", type=Path, required=True, help="markdown file to write (a .json goes beside it)")
+    args = parser.parse_args(argv)
+    if len(args.results) < 2:
+        parser.error("give the results.json of at least two seeds")
+    missing = [str(p) for p in args.results if not p.is_file()]
+    if missing:
+        parser.error(f"no such results file: {', '.join(missing)} (prefflow-bench writes <docs>/results.json)")
+    runs = [json.loads(p.read_text()) for p in args.results]
+    try:
+        combined = combine(runs)
+    except ValueError as err:
+        parser.error(str(err))
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(to_markdown(combined, [str(p) for p in args.results]))
+    args.out.with_suffix(".json").write_text(json.dumps(combined, indent=2))
+    print(f"combined {len(runs)} seeds: {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,56 @@
+"""Combining prefflow-bench runs of several training seeds."""
+
+from __future__ import annotations
+
+import copy
+import json
+
+import pytest
+
+from lerobot_prefflow.experiments import seeds
+
+
+def _run(seed: int, prefflow: dict[str, int], frozen: int = 25) -> dict:
+    tasks = list(prefflow)
+    cell = lambda k: {"success_rate": k / 50, "successes": k, "episodes": 50}  # noqa: E731
+    return {"preset": {"name": "paper", "training_seeds": [seed], "eval_episodes": 50, "tasks": tasks},
+            "tasks": tasks, "chosen_lambda": {t: 0.5 for t in tasks},
+            "data_curve": {"sizes": [0, 50], "mean_success": [50.0, 90.0 + seed]},
+            "methods": {"frozen": {t: cell(frozen) for t in tasks}, "prefflow": {t: cell(k) for t, k in prefflow.items()}}}
+
+
+def test_cells_pool_the_trials_of_every_seed_and_means_average_tasks_per_seed(tmp_path):
+    a, b = _run(0, {"usb": 45, "sata": 40}), _run(1, {"usb": 35, "sata": 50})
+    combined = seeds.combine([a, b])
+    usb = combined["methods"]["prefflow"]["tasks"]["usb"]
+    assert usb["per_seed"] == [90.0, 70.0]
+    assert usb["pooled"]["successes"] == 80 and usb["pooled"]["episodes"] == 100 and usb["pooled"]["rate"] == 80.0
+    lo, hi = usb["pooled"]["ci"]
+    assert 70.0 < lo < 80.0 < hi < 87.0
+    assert combined["methods"]["prefflow"]["mean_per_seed"] == [85.0, 85.0]
+    assert combined["methods"]["frozen"]["mean"] == 50.0
+    assert "interv_bc" not in combined["methods"]  # rows a run lacks are left out
+
+    paths = []
+    for i, run in enumerate((a, b)):
+        paths.append(tmp_path / f"r{i}.json")
+        paths[-1].write_text(json.dumps(run))
+    out = tmp_path / "seeds.md"
+    assert seeds.main([*map(str, paths), f"--out={out}"]) == 0
+    text = out.read_text()
+    assert "| **PreferenceFlow** | 90 / 70 → 80 [71, 87] | 80 / 100 → 90 [83, 94] | 85.0 / 85.0 | 85.0 |" in text
+    assert json.loads(out.with_suffix(".json").read_text())["seeds"] == [0, 1]
+
+
+def test_runs_of_different_protocols_or_the_same_seed_are_refused(tmp_path, capsys):
+    a = _run(0, {"usb": 45})
+    other = copy.deepcopy(a)
+    other["preset"]["training_seeds"] = [1]
+    other["preset"]["eval_episodes"] = 20
+    with pytest.raises(ValueError, match=r"differ in \['eval_episodes'\]"):
+        seeds.combine([a, other])
+    with pytest.raises(ValueError, match="repeat"):
+        seeds.combine([a, copy.deepcopy(a)])
+    with pytest.raises(SystemExit):
+        seeds.main([str(tmp_path / "missing.json"), str(tmp_path / "b.json"), f"--out={tmp_path / 'x.md'}"])
+    assert "no such results file" in capsys.readouterr().err
