@@ -132,10 +132,45 @@ def test_a_worker_records_video_with_forked_encoders_and_its_share_of_the_cores(
     monkeypatch.setattr(bench, "run_task", fake_run_task)
     monkeypatch.setattr(multiprocessing, "set_start_method", lambda method, force=False: seen.update(set=method))
     monkeypatch.setattr(multiprocessing, "get_start_method", lambda: seen.get("set"))
-    before = torch.get_num_threads()
+    import signal
+
+    before, handler = torch.get_num_threads(), signal.getsignal(signal.SIGTERM)
     monkeypatch.setenv("OMP_NUM_THREADS", "")
     try:
         bench._build_task_in_worker(bench.PRESETS["quick"], tmp_path, (), "usb", "demos", threads=1)
+        assert signal.getsignal(signal.SIGTERM) is bench._exit_on_signal
     finally:
         torch.set_num_threads(before)
+        signal.signal(signal.SIGTERM, handler)
     assert seen == {"set": "fork", "start": "fork", "threads": 1, "omp": "1", "latency": False, "task": "usb"}
+
+
+def test_a_stopped_parallel_run_records_its_wall_time_and_stops_its_workers(tmp_path):
+    """`kill` on prefflow-bench: the workers and their lerobot-train children stop, the invocation is logged."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    cmd = [sys.executable, "-m", "lerobot_prefflow.experiments.bench", "--preset=quick", "--tasks=usb,sata",
+           "--jobs=2", "--stage=base", f"--workdir={tmp_path}"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                            env=dict(os.environ, HF_HUB_OFFLINE="1"))
+    deadline = time.time() + 240
+    while not all((tmp_path / t / "demos" / "stage.json").is_file() for t in ("usb", "sata")):
+        assert proc.poll() is None and time.time() < deadline, "the demos stage never finished"
+        time.sleep(0.5)
+    while not any((tmp_path / t / "base.partial").is_dir() for t in ("usb", "sata")):  # inside lerobot-train
+        assert time.time() < deadline
+        time.sleep(0.2)
+    time.sleep(2)
+    proc.send_signal(signal.SIGTERM)
+    assert proc.wait(timeout=60) == 128 + signal.SIGTERM
+    runs = [json.loads(line) for line in (tmp_path / "invocations.jsonl").read_text().splitlines()]
+    assert len(runs) == 1 and runs[0]["finished"] is False and runs[0]["stages_built"] == 2
+    assert runs[0]["wall_seconds"] > 0
+    time.sleep(1)
+    leftover = subprocess.run(["pgrep", "-f", f"--output_dir={tmp_path}"], capture_output=True, text=True).stdout
+    assert leftover == "", f"lerobot-train still running after the stop: {leftover}"
+    assert not any((tmp_path / t / "base" / "stage.json").exists() for t in ("usb", "sata"))

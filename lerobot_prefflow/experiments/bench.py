@@ -18,6 +18,7 @@ import logging
 import os
 import shlex
 import shutil
+import signal
 import statistics
 import sys
 import time
@@ -26,6 +27,7 @@ from pathlib import Path
 from lerobot_prefflow.sim.tasks import TASKS
 
 from .pipeline import SCORER_VARIANTS, Benchmark, episodes_for_data_size
+from .stages import STAGE_FILE
 from .presets import PRESETS, Preset
 from .report import machine_description, write_report
 
@@ -214,6 +216,7 @@ def _build_task_in_worker(preset: Preset, workdir: Path, force: tuple[str, ...],
     # would then re-import everything for every episode (3 s of recording became 130 s). Fork, as a plain run does.
     if "fork" in multiprocessing.get_all_start_methods():
         multiprocessing.set_start_method("fork", force=True)
+    signal.signal(signal.SIGTERM, _exit_on_signal)  # a stopped worker takes its lerobot-train child with it
     for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS"):  # for lerobot-train and the other subprocesses
         os.environ[var] = str(threads)
     import torch
@@ -237,16 +240,31 @@ def build_tasks_in_parallel(preset: Preset, workdir: Path, force: tuple[str, ...
     with ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
         futures = {pool.submit(_build_task_in_worker, preset, workdir, force, task, until, threads): task
                    for task in preset.tasks}
-        for future in as_completed(futures):
-            try:
-                built.update(future.result())
-                logger.info("task %s: every stage built", futures[future])
-            except Exception as err:  # the other tasks go on; their finished stages stay cached
-                failures.append(f"{futures[future]}: {err}")
+        try:
+            for future in as_completed(futures):
+                try:
+                    built.update(future.result())
+                    logger.info("task %s: every stage built", futures[future])
+                except Exception as err:  # the other tasks go on; their finished stages stay cached
+                    failures.append(f"{futures[future]}: {err}")
+        except BaseException:  # stopped (Ctrl-C, kill): stop the workers too rather than wait for their tasks
+            pool.shutdown(wait=False, cancel_futures=True)
+            for process in multiprocessing.active_children():
+                process.terminate()
+            raise
     if failures:
         raise RuntimeError("prefflow-bench: a task failed (finished stages are cached; rerun the same command to "
                            "resume):\n" + "\n".join(failures))
     return built
+
+
+def _exit_on_signal(signum, frame):
+    raise SystemExit(128 + signum)
+
+
+def stages_built_since(workdir: Path, since: float) -> int:
+    """Stages whose result was written after `since` (a cached stage is read, never rewritten)."""
+    return sum(1 for marker in Path(workdir).rglob(STAGE_FILE) if marker.stat().st_mtime >= since)
 
 
 def record_invocation(workdir: Path, entry: dict) -> list[dict]:
@@ -342,28 +360,35 @@ def main(argv: list[str] | None = None) -> int:
     force = tuple(s for s in args.force.split(",") if s)
     until = "evaluations" if args.stage == "report" else args.stage
     started = time.time()
-    built_by_workers: dict[str, dict] = {}
-    if jobs > 1:
-        built_by_workers = build_tasks_in_parallel(preset, workdir, force, until, jobs)
-        force = ()  # the workers rebuilt the forced stages; below every stage is read from its cache
-    bench = Benchmark(preset, workdir, force=force)
-    per_task = {}
-    for task in preset.tasks:
-        logger.info("=== task %s ===", task)
-        per_task[task] = run_task(bench, task, until)
-    for path, record in built_by_workers.items():
-        bench.stage_seconds[path] = record
-    built = sum(not r["cached"] for r in bench.stage_seconds.values())
-    invocations = record_invocation(workdir, {
-        "command": "prefflow-bench " + " ".join(shlex.quote(a) for a in (argv if argv is not None else sys.argv[1:])),
-        "started": time.strftime("%Y-%m-%dT%H:%M:%S", time.gmtime(started)), "jobs": jobs,
-        "wall_seconds": round(time.time() - started, 1), "stages_built": built})
+    previous_handler = signal.signal(signal.SIGTERM, _exit_on_signal)  # `kill` ends the run via `finally`
+    finished = False
+    try:
+        built_by_workers: dict[str, dict] = {}
+        if jobs > 1:
+            built_by_workers = build_tasks_in_parallel(preset, workdir, force, until, jobs)
+            force = ()  # the workers rebuilt the forced stages; below every stage is read from its cache
+        bench = Benchmark(preset, workdir, force=force)
+        per_task = {}
+        for task in preset.tasks:
+            logger.info("=== task %s ===", task)
+            per_task[task] = run_task(bench, task, until)
+        for path, record in built_by_workers.items():
+            bench.stage_seconds[path] = record
+        finished = True
+    finally:  # an interrupted invocation is recorded too, so that the wall clock of a resumed run adds up
+        invocations = record_invocation(workdir, {
+            "command": "prefflow-bench " + " ".join(shlex.quote(a) for a in
+                                                    (argv if argv is not None else sys.argv[1:])),
+            "started": time.strftime("%Y-%m-%dT%H:%M:%S", time.gmtime(started)), "jobs": jobs,
+            "wall_seconds": round(time.time() - started, 1), "stages_built": stages_built_since(workdir, started),
+            "finished": finished})
+        signal.signal(signal.SIGTERM, previous_handler)
     if args.stage not in ("evaluations", "report"):
         logger.info("stopped after stage %s; outputs in %s", args.stage, workdir)
         return 0
     results = aggregate(preset, per_task)
     results["compute"] = compute_summary(bench.stage_seconds)
-    results["compute"]["invocations"] = [i for i in invocations if i["stages_built"]]
+    results["compute"]["invocations"] = [i for i in invocations if i["stages_built"] or not i.get("finished", True)]
     docs = args.docs or (Path("docs") / run_name if preset.name == "paper" else workdir / "docs")
     (docs / "videos").mkdir(parents=True, exist_ok=True)
     copied = []

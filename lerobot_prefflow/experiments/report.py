@@ -128,13 +128,15 @@ def write_report(results: dict, out_md: Path, out_json: Path, figures_dir: Path,
                   f"({compute['total_seconds'] / 3600:.2f} h) |")
         runs = compute.get("invocations") or []
         if runs:
-            md += ["", "Wall-clock time of the invocations that built stages (an interrupted invocation is not "
-                   "listed; with `--jobs` above 1 stages overlap, so the wall clock, not the sum above, is the "
-                   "time the run took):", "", "| started (UTC) | jobs | stages built | minutes |", "|---|---|---|---|"]
-            md += [f"| {r['started']} | {r['jobs']} | {r['stages_built']} | {r['wall_seconds'] / 60:.1f} |"
+            md += ["", "Wall-clock time of the invocations that built stages, interrupted ones included (with "
+                   "`--jobs` above 1 stages overlap, so the wall clock, not the sum above, is the time the run "
+                   "took; an interrupted invocation also counts the unfinished stage it lost):", "",
+                   "| started (UTC) | jobs | stages built | finished | minutes |", "|---|---|---|---|---|"]
+            md += [f"| {r['started']} | {r['jobs']} | {r['stages_built']} | "
+                   f"{'yes' if r.get('finished', True) else 'interrupted'} | {r['wall_seconds'] / 60:.1f} |"
                    for r in runs]
             total = sum(r["wall_seconds"] for r in runs)
-            md.append(f"| **total** | | | **{total / 60:.1f}** ({total / 3600:.2f} h) |")
+            md.append(f"| **total** | | | | **{total / 60:.1f}** ({total / 3600:.2f} h) |")
     md += ["", "Every number above is in the JSON: `" + rel(out_json) + "`.", ""]
     out_md.parent.mkdir(parents=True, exist_ok=True)
     out_md.write_text("\n".join(md))
