@@ -13,7 +13,8 @@ from lerobot_prefflow.experiments import seeds
 def _run(seed: int, prefflow: dict[str, int], frozen: int = 25) -> dict:
     tasks = list(prefflow)
     cell = lambda k: {"success_rate": k / 50, "successes": k, "episodes": 50}  # noqa: E731
-    return {"preset": {"name": "paper", "training_seeds": [seed], "eval_episodes": 50, "tasks": tasks},
+    return {"preset": {"name": "paper", "training_seeds": [seed], "eval_episodes": 50, "tasks": tasks,
+                       "takeover_episodes": 50},
             "tasks": tasks, "chosen_lambda": {t: 0.5 for t in tasks},
             "data_curve": {"sizes": [0, 50], "mean_success": [50.0, 90.0 + seed]},
             "methods": {"frozen": {t: cell(frozen) for t in tasks}, "prefflow": {t: cell(k) for t, k in prefflow.items()}}}
@@ -30,6 +31,8 @@ def test_cells_pool_the_trials_of_every_seed_and_means_average_tasks_per_seed(tm
     assert combined["methods"]["prefflow"]["mean_per_seed"] == [85.0, 85.0]
     assert combined["methods"]["frozen"]["mean"] == 50.0
     assert "interv_bc" not in combined["methods"]  # rows a run lacks are left out
+    assert combined["data_curve"]["sizes"] == [0, 50]
+    assert combined["data_curve"]["mean_success_per_seed"] == [[50.0, pytest.approx(85.0)], [50.0, pytest.approx(85.0)]]
 
     paths = []
     for i, run in enumerate((a, b)):
@@ -51,6 +54,12 @@ def test_runs_of_different_protocols_or_the_same_seed_are_refused(tmp_path, caps
         seeds.combine([a, other])
     with pytest.raises(ValueError, match="repeat"):
         seeds.combine([a, copy.deepcopy(a)])
+    more = _run(1, {"usb": 40, "sata": 30})  # a run with a task the other lacks: combined over the common ones
+    combined = seeds.combine([a, more])
+    assert combined["tasks"] == ["usb"] and combined["tasks_left_out"] == ["sata"]
+    assert combined["methods"]["prefflow"]["mean_per_seed"] == [90.0, 80.0]
+    with pytest.raises(ValueError, match="no task"):
+        seeds.combine([a, _run(1, {"sata": 30})])
     with pytest.raises(SystemExit):
         seeds.main([str(tmp_path / "missing.json"), str(tmp_path / "b.json"), f"--out={tmp_path / 'x.md'}"])
     assert "no such results file" in capsys.readouterr().err

@@ -38,9 +38,9 @@ def _seed(results: dict) -> int:
 
 
 def check_comparable(runs: list[dict]) -> None:
-    """Raise unless the runs share every preset setting but the training seed, and have distinct seeds."""
+    """Raise unless the runs share every preset setting but the seed and tasks, have distinct seeds and a task."""
     def protocol(run: dict) -> dict:
-        return {k: v for k, v in run["preset"].items() if k not in ("training_seeds", "name")}
+        return {k: v for k, v in run["preset"].items() if k not in ("training_seeds", "name", "tasks")}
 
     first = protocol(runs[0])
     for run in runs[1:]:
@@ -51,12 +51,19 @@ def check_comparable(runs: list[dict]) -> None:
     seeds = [_seed(r) for r in runs]
     if len(set(seeds)) != len(seeds):
         raise ValueError(f"training seeds {seeds} repeat; give each seed's results.json once")
+    if not common_tasks(runs):
+        raise ValueError("the runs share no task; combine runs of the same tasks")
+
+
+def common_tasks(runs: list[dict]) -> list[str]:
+    """The tasks every run has, in the first run's order (a run still in progress may report fewer)."""
+    return [t for t in runs[0]["tasks"] if all(t in run["tasks"] for run in runs)]
 
 
 def combine(runs: list[dict]) -> dict:
     """method → task → {per_seed: [rates %], pooled: {successes, episodes, rate, ci}}, plus per-seed task means."""
     check_comparable(runs)
-    tasks = runs[0]["tasks"]
+    tasks = common_tasks(runs)
     methods: dict = {}
     for _, key, _ in ROWS:
         if not all(key in run["methods"] for run in runs):
@@ -75,10 +82,25 @@ def combine(runs: list[dict]) -> dict:
             seed_means = [sum(per_task[t]["per_seed"][i] for t in tasks) / len(tasks) for i in range(len(runs))]
             methods[key] = {"tasks": per_task, "mean_per_seed": seed_means,
                             "mean": sum(seed_means) / len(seed_means)}
-    return {"seeds": [_seed(r) for r in runs], "tasks": tasks, "methods": methods,
+    left_out = sorted({t for run in runs for t in run["tasks"]} - set(tasks))
+    return {"seeds": [_seed(r) for r in runs], "tasks": tasks, "tasks_left_out": left_out, "methods": methods,
             "chosen_lambda": {str(_seed(r)): r.get("chosen_lambda") for r in runs},
-            "data_curve": {"sizes": runs[0]["data_curve"]["sizes"],
-                           "mean_success_per_seed": [r["data_curve"]["mean_success"] for r in runs]}}
+            "data_curve": data_curve(runs, tasks)}
+
+
+def data_curve(runs: list[dict], tasks: list[str]) -> dict:
+    """Mean success over `tasks` per data size and seed (0 episodes: the frozen base; all: PreferenceFlow)."""
+    sizes = runs[0]["data_curve"]["sizes"]
+    full = runs[0]["preset"]["takeover_episodes"]
+    key = lambda n: "frozen" if n == 0 else "prefflow" if n >= full else f"data{n}"  # noqa: E731
+    per_seed = []
+    for run in runs:
+        row = []
+        for n in sizes:
+            cells = [run["methods"].get(key(n), {}).get(t) for t in tasks]
+            row.append(None if any(c is None for c in cells) else 100 * sum(c["success_rate"] for c in cells) / len(cells))
+        per_seed.append(row)
+    return {"sizes": sizes, "mean_success_per_seed": per_seed}
 
 
 def to_markdown(combined: dict, sources: list[str]) -> str:
@@ -88,6 +110,8 @@ def to_markdown(combined: dict, sources: list[str]) -> str:
           "Each cell: success % per seed (" + slash + "), then the pooled rate over every seed's trials with its "
           "95 % Wilson interval. Mean: the task average per seed, then the average over seeds.", "",
           "Sources: " + ", ".join(f"`{s}`" for s in sources), ""]
+    if combined.get("tasks_left_out"):
+        md += [f"Tasks not in every run, left out: {', '.join(combined['tasks_left_out'])}.", ""]
     current = None
     for table_name, key, label in ROWS:
         row = combined["methods"].get(key)
