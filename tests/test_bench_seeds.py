@@ -17,7 +17,8 @@ def _run(seed: int, prefflow: dict[str, int], frozen: int = 25) -> dict:
                        "takeover_episodes": 50},
             "tasks": tasks, "chosen_lambda": {t: 0.5 for t in tasks},
             "data_curve": {"sizes": [0, 50], "mean_success": [50.0, 90.0 + seed]},
-            "methods": {"frozen": {t: cell(frozen) for t in tasks}, "prefflow": {t: cell(k) for t, k in prefflow.items()}}}
+            "methods": {"frozen": {t: cell(frozen) for t in tasks},
+                        "prefflow": {t: cell(k) for t, k in prefflow.items()}}}
 
 
 def test_cells_pool_the_trials_of_every_seed_and_means_average_tasks_per_seed(tmp_path):

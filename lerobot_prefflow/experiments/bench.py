@@ -388,7 +388,8 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     results = aggregate(preset, per_task)
     results["compute"] = compute_summary(bench.stage_seconds)
-    results["compute"]["invocations"] = [i for i in invocations if i["stages_built"] or not i.get("finished", True)]
+    results["compute"]["invocations"] = [i for i in invocations  # the ones that cost time
+                                         if i["stages_built"] or not i.get("finished", True)]
     docs = args.docs or (Path("docs") / run_name if preset.name == "paper" else workdir / "docs")
     (docs / "videos").mkdir(parents=True, exist_ok=True)
     copied = []

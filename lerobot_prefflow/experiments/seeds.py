@@ -98,7 +98,8 @@ def data_curve(runs: list[dict], tasks: list[str]) -> dict:
         row = []
         for n in sizes:
             cells = [run["methods"].get(key(n), {}).get(t) for t in tasks]
-            row.append(None if any(c is None for c in cells) else 100 * sum(c["success_rate"] for c in cells) / len(cells))
+            missing = any(c is None for c in cells)
+            row.append(None if missing else 100 * sum(c["success_rate"] for c in cells) / len(cells))
         per_seed.append(row)
     return {"sizes": sizes, "mean_success_per_seed": per_seed}
 
