@@ -113,10 +113,12 @@ def test_jobs_build_tasks_in_worker_processes_then_read_them_from_the_cache(tmp_
     assert all(r["wall_seconds"] > 0 for r in runs)
 
 
-def test_a_worker_records_video_with_forked_encoders_and_its_share_of_the_cores(tmp_path, monkeypatch):
+def test_a_worker_records_video_with_forked_encoders_and_shares_the_cores_among_running_tasks(tmp_path,
+                                                                                               monkeypatch):
     """A spawned worker would otherwise hand "spawn" to LeRobot's per-episode encoding pools (re-importing all)."""
     import multiprocessing
     import os
+    import signal
 
     import torch
 
@@ -125,24 +127,30 @@ def test_a_worker_records_video_with_forked_encoders_and_its_share_of_the_cores(
     seen = {}
 
     def fake_run_task(b, task, until, measure_latency_now=True):
-        seen.update(start=multiprocessing.get_start_method(), threads=torch.get_num_threads(),
-                    omp=os.environ["OMP_NUM_THREADS"], latency=measure_latency_now, task=task)
+        seen.update(start=multiprocessing.get_start_method(), running=bench._running_tasks.value,
+                    latency=measure_latency_now, task=task, threads=b.before_stage())
         return {}
 
     monkeypatch.setattr(bench, "run_task", fake_run_task)
+    monkeypatch.setattr(bench, "usable_cores", lambda: 4)
     monkeypatch.setattr(multiprocessing, "set_start_method", lambda method, force=False: seen.update(set=method))
     monkeypatch.setattr(multiprocessing, "get_start_method", lambda: seen.get("set"))
-    import signal
-
     before, handler = torch.get_num_threads(), signal.getsignal(signal.SIGTERM)
     monkeypatch.setenv("OMP_NUM_THREADS", "")
+    running = multiprocessing.get_context("spawn").Value("i", 1)  # another task is being built
     try:
-        bench._build_task_in_worker(bench.PRESETS["quick"], tmp_path, (), "usb", "demos", threads=1)
+        bench._init_worker(running)
+        bench._build_task_in_worker(bench.PRESETS["quick"], tmp_path, (), "usb", "demos")
         assert signal.getsignal(signal.SIGTERM) is bench._exit_on_signal
+        assert running.value == 1  # this task counted itself in and out
+        assert os.environ["OMP_NUM_THREADS"] == "2" and torch.get_num_threads() == 2
+        running.value = 0  # the last task left running gets every core at its next stage
+        assert bench.share_the_cores() == 4 and os.environ["OMP_NUM_THREADS"] == "4"
     finally:
+        bench._init_worker(None)
         torch.set_num_threads(before)
         signal.signal(signal.SIGTERM, handler)
-    assert seen == {"set": "fork", "start": "fork", "threads": 1, "omp": "1", "latency": False, "task": "usb"}
+    assert seen == {"set": "fork", "start": "fork", "running": 2, "latency": False, "task": "usb", "threads": 2}
 
 
 def test_a_stopped_parallel_run_records_its_wall_time_and_stops_its_workers(tmp_path):

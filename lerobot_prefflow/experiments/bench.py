@@ -203,12 +203,35 @@ def usable_cores() -> int:
     return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
 
 
-def _build_task_in_worker(preset: Preset, workdir: Path, force: tuple[str, ...], task: str, until: str,
-                          threads: int) -> dict:
-    """One task's stages in a `--jobs` worker process, on `threads` cores; the results stay in the stage caches.
+_running_tasks = None  # in a `--jobs` worker: the shared count of tasks being built right now
 
-    Most stages are many small ops (the scorer, one env step at a time) that a second thread barely speeds up, so
-    two tasks at one thread each finish in about half the time of one task after the other at two threads.
+
+def _init_worker(running) -> None:
+    global _running_tasks
+    _running_tasks = running
+
+
+def share_the_cores() -> int:
+    """Give this worker an equal share of the cores among the tasks running now; returns its thread count.
+
+    Called before every stage, so that the last task left running gets every core rather than its first share.
+    """
+    import torch
+
+    running = max(1, _running_tasks.value) if _running_tasks is not None else 1
+    threads = max(1, usable_cores() // running)
+    for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS"):  # for lerobot-train and the other subprocesses
+        os.environ[var] = str(threads)
+    torch.set_num_threads(threads)
+    return threads
+
+
+def _build_task_in_worker(preset: Preset, workdir: Path, force: tuple[str, ...], task: str, until: str) -> dict:
+    """One task's stages in a `--jobs` worker process; the results stay in the stage caches.
+
+    Many stages are small ops that a second thread barely speeds up: on 2 cores, two scorer trainings at one thread
+    each took 52 s against 109 s one after the other (benchmarks/parallel_scorers.py). Base training gains nothing
+    from it and loses nothing either (18.7 min for a base beside another task's stages, against 9.3 min alone).
     """
     import multiprocessing
 
@@ -217,14 +240,17 @@ def _build_task_in_worker(preset: Preset, workdir: Path, force: tuple[str, ...],
     if "fork" in multiprocessing.get_all_start_methods():
         multiprocessing.set_start_method("fork", force=True)
     signal.signal(signal.SIGTERM, _exit_on_signal)  # a stopped worker takes its lerobot-train child with it
-    for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS"):  # for lerobot-train and the other subprocesses
-        os.environ[var] = str(threads)
-    import torch
-
-    torch.set_num_threads(threads)
     logging.basicConfig(level=logging.INFO, format=f"%(asctime)s [{task}] %(name)s: %(message)s", force=True)
-    bench = Benchmark(preset, workdir, force=force)
-    run_task(bench, task, until, measure_latency_now=False)  # latency is measured later, with the cores free
+    if _running_tasks is not None:
+        with _running_tasks.get_lock():
+            _running_tasks.value += 1
+    try:
+        bench = Benchmark(preset, workdir, force=force, before_stage=share_the_cores)
+        run_task(bench, task, until, measure_latency_now=False)  # latency is measured later, with the cores free
+    finally:
+        if _running_tasks is not None:
+            with _running_tasks.get_lock():
+                _running_tasks.value -= 1
     return bench.stage_seconds
 
 
@@ -233,12 +259,15 @@ def build_tasks_in_parallel(preset: Preset, workdir: Path, force: tuple[str, ...
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor, as_completed
 
-    threads = max(1, usable_cores() // jobs)
-    logger.info("building %d tasks in %d worker processes, %d thread(s) each", len(preset.tasks), jobs, threads)
+    context = multiprocessing.get_context("spawn")
+    running = context.Value("i", 0)
+    logger.info("building %d tasks in %d worker processes, the cores shared among the tasks running",
+                len(preset.tasks), jobs)
     built: dict[str, dict] = {}
     failures = []
-    with ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
-        futures = {pool.submit(_build_task_in_worker, preset, workdir, force, task, until, threads): task
+    with ProcessPoolExecutor(max_workers=jobs, mp_context=context, initializer=_init_worker,
+                             initargs=(running,)) as pool:
+        futures = {pool.submit(_build_task_in_worker, preset, workdir, force, task, until): task
                    for task in preset.tasks}
         try:
             for future in as_completed(futures):
@@ -331,9 +360,9 @@ def main(argv: list[str] | None = None) -> int:
                         help="run the pipeline up to and including this stage (default: everything)")
     parser.add_argument("--jobs", type=int, default=None,
                         help="tasks built at the same time, each in its own process with an equal share of the "
-                             "cores (default: as many as there are tasks and cores). One thread per task is "
-                             "about as fast as two for these small models, so on 2 cores two tasks at a time take "
-                             "about half as long as one after the other; --jobs=1 builds them in turn")
+                             "cores (default: as many as there are tasks and cores). The small scorer trains about "
+                             "as fast on one thread as on two, so on 2 cores two tasks at a time finish sooner than "
+                             "one after the other; --jobs=1 builds them in turn")
     parser.add_argument("--force", default="", help="comma-separated stage names to rebuild even if cached")
     parser.add_argument("--docs", type=Path, default=None,
                         help="where results.md, results.json and figures go (default: docs/paper/ for paper, "

@@ -17,6 +17,7 @@ import os
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -84,14 +85,18 @@ class TaskArtifacts:
 class Benchmark:
     """Runs one preset in `workdir`; every stage can also be run alone through `run_stages`."""
 
-    def __init__(self, preset: Preset, workdir: Path, force: tuple[str, ...] = ()):
+    def __init__(self, preset: Preset, workdir: Path, force: tuple[str, ...] = (),
+                 before_stage: Callable[[], object] | None = None):
         self.preset = preset
         self.workdir = Path(workdir).resolve()  # subprocesses run in other folders
         self.force = set(force)
+        self.before_stage = before_stage  # e.g. a `--jobs` worker re-sharing the cores
         # Every stage this run used, with the seconds it took when it was built (now or in an earlier run).
         self.stage_seconds: dict[str, dict] = {}
 
     def _stage(self, name: str, path: Path, inputs: dict, build) -> StageResult:
+        if self.before_stage is not None:
+            self.before_stage()
         result = run_stage(name, path, inputs, build, force=name.split(":")[0] in self.force)
         self.stage_seconds[str(result.path)] = {"stage": name.split(":")[0], "seconds": result.info.get("seconds"),
                                                 "cached": result.skipped}
