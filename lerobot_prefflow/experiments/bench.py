@@ -291,9 +291,10 @@ def _exit_on_signal(signum, frame):
     raise SystemExit(128 + signum)
 
 
-def stages_built_since(workdir: Path, since: float) -> int:
-    """Stages whose result was written after `since` (a cached stage is read, never rewritten)."""
-    return sum(1 for marker in Path(workdir).rglob(STAGE_FILE) if marker.stat().st_mtime >= since)
+def stages_built_since(workdir: Path, tasks, since: float) -> int:
+    """Stages of `tasks` whose result was written after `since` (a cached stage is read, never rewritten)."""
+    return sum(1 for task in tasks for marker in (Path(workdir) / task).rglob(STAGE_FILE)
+               if marker.stat().st_mtime >= since)
 
 
 def record_invocation(workdir: Path, entry: dict) -> list[dict]:
@@ -409,7 +410,7 @@ def main(argv: list[str] | None = None) -> int:
             "command": "prefflow-bench " + " ".join(shlex.quote(a) for a in
                                                     (argv if argv is not None else sys.argv[1:])),
             "started": time.strftime("%Y-%m-%dT%H:%M:%S", time.gmtime(started)), "jobs": jobs,
-            "wall_seconds": round(time.time() - started, 1), "stages_built": stages_built_since(workdir, started),
+            "wall_seconds": round(time.time() - started, 1), "stages_built": stages_built_since(workdir, preset.tasks, started),
             "finished": finished})
         signal.signal(signal.SIGTERM, previous_handler)
     if args.stage not in ("evaluations", "report"):
