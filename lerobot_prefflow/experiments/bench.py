@@ -410,7 +410,8 @@ def main(argv: list[str] | None = None) -> int:
             "command": "prefflow-bench " + " ".join(shlex.quote(a) for a in
                                                     (argv if argv is not None else sys.argv[1:])),
             "started": time.strftime("%Y-%m-%dT%H:%M:%S", time.gmtime(started)), "jobs": jobs,
-            "wall_seconds": round(time.time() - started, 1), "stages_built": stages_built_since(workdir, preset.tasks, started),
+            "wall_seconds": round(time.time() - started, 1),
+            "stages_built": stages_built_since(workdir, preset.tasks, started),
             "finished": finished})
         signal.signal(signal.SIGTERM, previous_handler)
     if args.stage not in ("evaluations", "report"):
