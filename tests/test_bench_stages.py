@@ -182,3 +182,18 @@ def test_a_stopped_parallel_run_records_its_wall_time_and_stops_its_workers(tmp_
     leftover = subprocess.run(["pgrep", "-f", f"--output_dir={tmp_path}"], capture_output=True, text=True).stdout
     assert leftover == "", f"lerobot-train still running after the stop: {leftover}"
     assert not any((tmp_path / t / "base" / "stage.json").exists() for t in ("usb", "sata"))
+
+
+def test_lerobot_train_runs_with_the_thread_count_it_is_given(tmp_path, monkeypatch):
+    import subprocess
+
+    from lerobot_prefflow.experiments import pipeline
+
+    seen = []
+    monkeypatch.setattr(subprocess, "run",
+                        lambda cmd, **kw: seen.append(kw["env"]) or subprocess.CompletedProcess(cmd, 0))
+    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
+    pipeline.lerobot_train(tmp_path, tmp_path / "data", 10, 4, [], 0, "train", threads=pipeline.SCORER_THREADS)
+    pipeline.lerobot_train(tmp_path, tmp_path / "data", 10, 4, [], 0, "train")
+    assert seen[0]["OMP_NUM_THREADS"] == "1" and seen[0]["MKL_NUM_THREADS"] == "1"
+    assert "OMP_NUM_THREADS" not in seen[1]  # the base and BC keep torch's default

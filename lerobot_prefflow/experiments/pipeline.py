@@ -53,24 +53,32 @@ def _env() -> dict:
                 MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"), LP_NUM_THREADS=os.environ.get("LP_NUM_THREADS", "0"))
 
 
-def _run(cmd: list[str], log_file: Path) -> None:
+def _run(cmd: list[str], log_file: Path, extra_env: dict | None = None) -> None:
     """Run a console script, its output in `log_file`; on failure show the end of the log."""
     log_file.parent.mkdir(parents=True, exist_ok=True)
     with open(log_file, "w") as log:
-        proc = subprocess.run(cmd, stdout=log, stderr=subprocess.STDOUT, env=_env(), cwd=log_file.parent)
+        proc = subprocess.run(cmd, stdout=log, stderr=subprocess.STDOUT, env={**_env(), **(extra_env or {})},
+                              cwd=log_file.parent)
     if proc.returncode != 0:
         tail = log_file.read_text()[-4000:]
         raise RuntimeError(f"`{' '.join(cmd[:3])} …` failed (exit {proc.returncode}); see {log_file}:\n{tail}")
 
 
+# The scorer (and the QGF critic) train on one thread. On 2 cores one thread was as fast as two (52.4 s against
+# 55.3 s for 300 steps, benchmarks/parallel_scorers.py), and with a second thread a step took 20x longer whenever
+# another job held a core (OpenMP threads waiting on each other: the update took 1.36 s against 0.07 s).
+SCORER_THREADS = 1
+
+
 def lerobot_train(out: Path, dataset_root: Path, steps: int, batch: int, policy_args: list[str], seed: int,
-                  log_name: str) -> Path:
-    """lerobot-train into `out/train`; returns the final `pretrained_model` folder."""
+                  log_name: str, threads: int | None = None) -> Path:
+    """lerobot-train into `out/train`; returns the final `pretrained_model` folder. `threads`: torch's CPU threads."""
     cmd = [str(BIN / "lerobot-train"), *policy_args, f"--dataset.repo_id=local/{dataset_root.name}",
            f"--dataset.root={dataset_root}", f"--output_dir={out / 'train'}", f"--steps={steps}",
            f"--save_freq={steps}", f"--batch_size={batch}", f"--seed={seed}", "--policy.device=cpu",
            "--policy.push_to_hub=false", "--wandb.enable=false", "--num_workers=0", f"--log_freq={max(1, steps // 20)}"]
-    _run(cmd, out / f"{log_name}.log")
+    _run(cmd, out / f"{log_name}.log",
+         {"OMP_NUM_THREADS": str(threads), "MKL_NUM_THREADS": str(threads)} if threads else None)
     return out / "train" / "checkpoints" / "last" / "pretrained_model"
 
 
@@ -220,7 +228,8 @@ class Benchmark:
             args += [f"--policy.{k}={str(v).lower() if isinstance(v, bool) else v}" for k, v in overrides.items()]
             if episodes is not None:
                 args.append(f"--dataset.episodes=[{','.join(map(str, episodes))}]")
-            ckpt = lerobot_train(tmp, pairs.path / "dataset", p.scorer_steps, p.scorer_batch, args, seed, "train")
+            ckpt = lerobot_train(tmp, pairs.path / "dataset", p.scorer_steps, p.scorer_batch, args, seed, "train",
+                                 threads=SCORER_THREADS)
             (tmp / "model").symlink_to(ckpt.relative_to(tmp))
             return {"checkpoint": str(ckpt.relative_to(tmp)), "final_metrics": _last_metrics(tmp / "train.log")}
 
@@ -264,7 +273,8 @@ class Benchmark:
             info = outcome_dataset(sources, tmp / "dataset", num_steps=10)
             args = [f"--config_path={SCORER_CONFIG}", f"--policy.base_path={(base.path / 'model').resolve()}",
                     f"--policy.feature_cache_dir={self.workdir.resolve() / 'feature_cache'}", "--policy.objective=outcome"]
-            ckpt = lerobot_train(tmp, tmp / "dataset", p.scorer_steps, p.scorer_batch, args, seed, "train_qgf")
+            ckpt = lerobot_train(tmp, tmp / "dataset", p.scorer_steps, p.scorer_batch, args, seed, "train_qgf",
+                                 threads=SCORER_THREADS)
             (tmp / "model").symlink_to(ckpt.relative_to(tmp))
             return {**info, "failed_rollouts_used": len(failed)}
 
