@@ -197,3 +197,15 @@ def test_lerobot_train_runs_with_the_thread_count_it_is_given(tmp_path, monkeypa
     pipeline.lerobot_train(tmp_path, tmp_path / "data", 10, 4, [], 0, "train")
     assert seen[0]["OMP_NUM_THREADS"] == "1" and seen[0]["MKL_NUM_THREADS"] == "1"
     assert "OMP_NUM_THREADS" not in seen[1]  # the base and BC keep torch's default
+
+
+def test_final_metrics_are_read_from_lerobot_trains_last_metrics_line(tmp_path):
+    from lerobot_prefflow.experiments.pipeline import _last_metrics
+
+    log = tmp_path / "train.log"
+    log.write_text(
+        "INFO 2026-12-15 07:56:30 ot_train.py:641 step:30 smpl:960 loss:0.509 lr:2.5e-04 pair_accuracy:0.934\n"
+        "Training:  10%|█ 60/600\n"
+        "INFO 2026-12-15 07:56:33 ot_train.py:641 step:60 smpl:2K loss:0.268 lr:3.0e-04 pair_accuracy:0.998\n")
+    # The logger's "file.py:line" prefix is not a metric; "2K" is not a number and is skipped.
+    assert _last_metrics(log) == {"step": 60.0, "loss": 0.268, "lr": 3.0e-04, "pair_accuracy": 0.998}

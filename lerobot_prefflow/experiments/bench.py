@@ -229,9 +229,10 @@ def share_the_cores() -> int:
 def _build_task_in_worker(preset: Preset, workdir: Path, force: tuple[str, ...], task: str, until: str) -> dict:
     """One task's stages in a `--jobs` worker process; the results stay in the stage caches.
 
-    Many stages are small ops that a second thread barely speeds up: on 2 cores, two scorer trainings at one thread
-    each took 52 s against 109 s one after the other (benchmarks/parallel_scorers.py). Base training gains nothing
-    from it and loses nothing either (18.7 min for a base beside another task's stages, against 9.3 min alone).
+    Many stages are small ops that a second thread barely speeds up: on 2 cores, two 300-step scorer trainings at one
+    thread each took 38.0 s side by side against 58.3 s one after the other at two threads
+    (benchmarks/parallel_scorers.py, docs/benchmarks.md). Base training gains nothing from it and loses nothing
+    either (18.7 min for a base beside another task's stages, against 9.3 min alone).
     """
     import multiprocessing
 

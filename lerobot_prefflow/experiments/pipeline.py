@@ -64,9 +64,10 @@ def _run(cmd: list[str], log_file: Path, extra_env: dict | None = None) -> None:
         raise RuntimeError(f"`{' '.join(cmd[:3])} …` failed (exit {proc.returncode}); see {log_file}:\n{tail}")
 
 
-# The scorer (and the QGF critic) train on one thread. On 2 cores one thread was as fast as two (52.4 s against
-# 55.3 s for 300 steps, benchmarks/parallel_scorers.py), and with a second thread a step took 20x longer whenever
-# another job held a core (OpenMP threads waiting on each other: the update took 1.36 s against 0.07 s).
+# The scorer (and the QGF critic) train on one thread. Two one-thread trainings side by side finish in 38.0 s
+# against 58.3 s for two two-thread ones in turn (300 steps, benchmarks/parallel_scorers.py), and with a second
+# thread a step took 20x longer whenever another job held a core (OpenMP threads waiting on each other: the update
+# took 1.36 s against 0.07 s).
 SCORER_THREADS = 1
 
 
@@ -415,7 +416,9 @@ def _last_metrics(log: Path) -> dict:
     if not lines:
         return {}
     metrics = {}
-    for token in lines[-1].split(" "):
+    # The line starts with the logger's "file.py:line" prefix; the metrics begin at "step:".
+    line = lines[-1][lines[-1].index("step:"):]
+    for token in line.split(" "):
         if ":" in token:
             key, _, value = token.partition(":")
             try:
