@@ -209,3 +209,51 @@ def test_final_metrics_are_read_from_lerobot_trains_last_metrics_line(tmp_path):
         "INFO 2026-12-15 07:56:33 ot_train.py:641 step:60 smpl:2K loss:0.268 lr:3.0e-04 pair_accuracy:0.998\n")
     # The logger's "file.py:line" prefix is not a metric; "2K" is not a number and is skipped.
     assert _last_metrics(log) == {"step": 60.0, "loss": 0.268, "lr": 3.0e-04, "pair_accuracy": 0.998}
+
+
+def _fake_rollout_waves(tmp_path, monkeypatch, success_of_seed):
+    """A Benchmark whose rollout waves are stubbed: episode seeds succeed or fail by `success_of_seed`."""
+    from lerobot_prefflow.experiments import pipeline
+    from lerobot_prefflow.experiments.presets import PRESETS
+
+    calls = []
+
+    def takeovers(self, task, base, n_episodes=None, name="takeovers", max_takeovers=None, seed_offset=0,
+                  require_takeover=True):
+        calls.append((name, n_episodes, seed_offset))
+        path = tmp_path / name
+        (path / "dataset" / "meta").mkdir(parents=True)
+        episodes = [{"success": success_of_seed(seed_offset + i)} for i in range(n_episodes)]
+        (path / "dataset" / "meta" / "prefflow_takeovers.json").write_text(json.dumps({"per_episode": episodes}))
+        return pipeline.StageResult(name, path, f"key-{name}", False, {"episodes": n_episodes})
+
+    monkeypatch.setattr(pipeline.Benchmark, "takeovers", takeovers)
+    bench = pipeline.Benchmark(PRESETS["paper"], tmp_path / "work")
+    return bench, calls
+
+
+def test_qgf_rolls_the_base_out_in_waves_until_fifty_have_failed(tmp_path, monkeypatch):
+    # A base that fails one episode in five: wave 0 (100 episodes) gives 20 failures, so a second wave is sized
+    # for the 30 missing ones with a 25 % margin and starts where wave 0's seeds ended.
+    bench, calls = _fake_rollout_waves(tmp_path, monkeypatch, lambda seed: seed % 5 != 0)
+    waves, kept = bench.rollouts("usb", base=None)
+    start = 50_000
+    assert calls == [("rollouts", 100, start), ("rollouts_w1", 188, start + 100)]
+    assert [len(failed) for _, failed in kept] == [20, 30]  # exactly the 50 the protocol asks for
+    assert kept[1][1][:3] == [0, 5, 10]  # the first failures of wave 1, in seed order
+    assert [w.name for w in waves] == ["rollouts", "rollouts_w1"]
+
+
+def test_qgf_rollouts_stop_at_the_cap_for_a_base_that_never_fails(tmp_path, monkeypatch):
+    bench, calls = _fake_rollout_waves(tmp_path, monkeypatch, lambda seed: True)
+    waves, kept = bench.rollouts("usb", base=None)
+    assert sum(n for _, n, _ in calls) == 500  # QGF_ROLLOUT_CAP_FACTOR x the 50 failures wanted
+    assert [offset for _, _, offset in calls] == [50_000, 50_100]  # contiguous, disjoint seeds
+    assert all(not failed for _, failed in kept)
+
+
+def test_qgf_rollouts_are_one_wave_when_it_gives_enough_failures(tmp_path, monkeypatch):
+    bench, calls = _fake_rollout_waves(tmp_path, monkeypatch, lambda seed: seed % 2 == 0)
+    waves, kept = bench.rollouts("usb", base=None)
+    assert calls == [("rollouts", 100, 50_000)]  # the original stage, whose cache key is unchanged
+    assert len(kept[0][1]) == 50

@@ -78,6 +78,8 @@ def run_task(bench: Benchmark, task: str, until: str, measure_latency_now: bool 
         return out
     bc = bench.intervention_bc(task, base, takeovers, demos, seed)
     qgf = bench.qgf(task, base, demos, seed)
+    out["data"].update(qgf_rollouts=qgf.info.get("rollout_episodes"),
+                       qgf_failed_rollouts=qgf.info.get("failed_rollouts_used"))
     if until == "baselines":
         return out
 

@@ -13,7 +13,9 @@ import dataclasses
 import hashlib
 import json
 import logging
+import math
 import os
+import re
 import subprocess
 import sys
 import time
@@ -31,6 +33,10 @@ BIN = Path(sys.executable).parent
 REPO_CONFIGS = Path(__file__).resolve().parents[2] / "configs"
 BASE_CONFIG = REPO_CONFIGS / "sim" / "base_pi05_small.json"
 SCORER_CONFIG = REPO_CONFIGS / "sim" / "scorer_prefflow.json"
+# QGF's failed base rollouts come from the takeovers seed range, above the takeover episodes' own seeds; at most
+# this many times the failures wanted are rolled out (a base that almost never fails gives its critic fewer).
+QGF_ROLLOUT_SEED_OFFSET = 50_000
+QGF_ROLLOUT_CAP_FACTOR = 10
 
 
 def _file_hash(path: Path) -> str:
@@ -106,8 +112,9 @@ class Benchmark:
     def _stage(self, name: str, path: Path, inputs: dict, build) -> StageResult:
         if self.before_stage is not None:
             self.before_stage()
-        result = run_stage(name, path, inputs, build, force=name.split(":")[0] in self.force)
-        self.stage_seconds[str(result.path)] = {"stage": name.split(":")[0], "seconds": result.info.get("seconds"),
+        kind = re.sub(r"_w\d+$", "", name.split(":")[0])  # a later wave of rollouts is still rollouts
+        result = run_stage(name, path, inputs, build, force=kind in self.force)
+        self.stage_seconds[str(result.path)] = {"stage": kind, "seconds": result.info.get("seconds"),
                                                 "cached": result.skipped}
         return result
 
@@ -256,28 +263,52 @@ class Benchmark:
         return self._stage(f"bc:{task}:s{seed}", self._task_dir(task) / "baselines" / f"interv_bc_s{seed}", inputs,
                            build)
 
+    def rollouts(self, task: str, base: StageResult) -> tuple[list[StageResult], list[tuple[StageResult, list[int]]]]:
+        """Frozen-base rollouts in waves until `failed_rollouts` of them have failed, or the cap is reached.
+
+        Wave 0 rolls out twice the failures wanted. A strong base fails rarely, so each later wave is sized from
+        the failure rate seen so far (with a margin) and starts where the previous one's seeds ended; every wave
+        is its own cached stage. Returns the waves and, per wave, the failed episodes kept (in seed order).
+        """
+        p = self.preset
+        wanted, cap = p.failed_rollouts, max(p.failed_rollouts * QGF_ROLLOUT_CAP_FACTOR, 4)
+        waves, kept, episodes, failures = [], [], 0, 0
+        size = max(p.failed_rollouts * 2, 4)
+        while True:
+            name = "rollouts" if not waves else f"rollouts_w{len(waves)}"  # wave 0 keeps its original stage
+            wave = self.takeovers(task, base, n_episodes=size, name=name, max_takeovers=0,
+                                  seed_offset=QGF_ROLLOUT_SEED_OFFSET + episodes, require_takeover=False)
+            waves.append(wave)
+            per_episode = json.loads((wave.path / "dataset" / "meta" / "prefflow_takeovers.json").read_text())
+            failed = [i for i, ep in enumerate(per_episode["per_episode"]) if not ep["success"]][: wanted - failures]
+            kept.append((wave, failed))
+            episodes, failures = episodes + size, failures + len(failed)
+            if failures >= wanted or episodes >= cap:
+                return waves, kept
+            rate = max(failures / episodes, 1 / episodes)  # no failure yet: assume one more per wave's worth
+            size = min(cap - episodes, max(4, math.ceil(1.25 * (wanted - failures) / rate)))
+
     def qgf(self, task: str, base: StageResult, demos: StageResult, seed: int) -> StageResult:
         from .datasets import outcome_dataset
 
         p = self.preset
-        rollouts = self.takeovers(task, base, n_episodes=max(p.failed_rollouts * 2, 4), name="rollouts",
-                                  max_takeovers=0, seed_offset=50_000, require_takeover=False)
-        inputs = {"base": base.key, "demos": demos.key, "rollouts": rollouts.key, "steps": p.scorer_steps,
+        waves, kept = self.rollouts(task, base)
+        inputs = {"base": base.key, "demos": demos.key, "rollouts": [w.key for w in waves], "steps": p.scorer_steps,
                   "seed": seed, "config": _file_hash(SCORER_CONFIG)}
+        if len(waves) == 1:  # one wave: the key a single-wave run has always had, so its cached critic stays valid
+            inputs["rollouts"] = waves[0].key
 
         def build(tmp: Path) -> dict:
-            per_episode = json.loads((rollouts.path / "dataset" / "meta" / "prefflow_takeovers.json").read_text())
-            failed = [i for i, ep in enumerate(per_episode["per_episode"]) if not ep["success"]][: p.failed_rollouts]
             sources = [(demos.path / "dataset", 1.0, None)]
-            if failed:
-                sources.append((rollouts.path / "dataset", 0.0, failed))
+            sources += [(wave.path / "dataset", 0.0, failed) for wave, failed in kept if failed]
             info = outcome_dataset(sources, tmp / "dataset", num_steps=10)
             args = [f"--config_path={SCORER_CONFIG}", f"--policy.base_path={(base.path / 'model').resolve()}",
                     f"--policy.feature_cache_dir={self.workdir.resolve() / 'feature_cache'}", "--policy.objective=outcome"]
             ckpt = lerobot_train(tmp, tmp / "dataset", p.scorer_steps, p.scorer_batch, args, seed, "train_qgf",
                                  threads=SCORER_THREADS)
             (tmp / "model").symlink_to(ckpt.relative_to(tmp))
-            return {**info, "failed_rollouts_used": len(failed)}
+            return {**info, "failed_rollouts_used": sum(len(f) for _, f in kept),
+                    "rollout_episodes": sum(w.info.get("episodes", 0) for w in waves), "rollout_waves": len(waves)}
 
         return self._stage(f"qgf:{task}:s{seed}", self._task_dir(task) / "baselines" / f"qgf_s{seed}", inputs,
                            build)

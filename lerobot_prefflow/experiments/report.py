@@ -111,11 +111,12 @@ def write_report(results: dict, out_md: Path, out_json: Path, figures_dir: Path,
         md += [f"- [{Path(v).name}]({v})" for v in results["videos"]]
         md.append("")
     md += ["## Data", "", "| task | demos | takeover episodes | takeover s / episode | pairs | anchors | base success "
-           "during takeovers |", "|---|---|---|---|---|---|---|"]
+           "during takeovers | QGF: failed base rollouts / rollouts |", "|---|---|---|---|---|---|---|---|"]
     for t in tasks:
         d = results["data"].get(t, {})
         md.append(f"| {t} | {d.get('demos')} | {d.get('takeover_episodes')} | {_fmt(d.get('takeover_seconds'))} | "
-                  f"{d.get('pairs')} | {d.get('anchors')} | {_fmt(d.get('base_success_with_takeovers'))} |")
+                  f"{d.get('pairs')} | {d.get('anchors')} | {_fmt(d.get('base_success_with_takeovers'))} | "
+                  f"{d.get('qgf_failed_rollouts')} / {d.get('qgf_rollouts')} |")
     compute = results.get("compute")
     if compute:
         md += ["", "## Compute", "",
