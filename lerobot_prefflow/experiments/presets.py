@@ -49,8 +49,8 @@ PRESETS: dict[str, Preset] = {
         guidance_grid=(0.5, 2.0), data_sizes=(0, 2, 4), episode_length=60, gate_drift_after=20, latency_repeats=5,
     ),
     # The paper's protocol (50 demos, 50 takeover episodes, 50 trials per task and method). On 2 CPU cores, with
-    # two tasks built at a time, the seed-1 run built about 2.3 tasks in 91 min: about 160 min for the four,
-    # estimated, not yet timed from nothing (docs/results.md §0c).
+    # two tasks built at a time, seed 2 ran from nothing in 105 min (docs/results.md §0d), before QGF's rollouts
+    # came in waves until 50 had failed.
     "paper": Preset(
         name="paper", tasks=("ethernet", "usb", "sata", "charger"), demos=50, base_steps=1500, base_batch=32,
         takeover_episodes=50, failed_rollouts=50, scorer_steps=600, scorer_batch=32, bc_steps=400,
