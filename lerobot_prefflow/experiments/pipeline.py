@@ -285,7 +285,7 @@ class Benchmark:
             episodes, failures = episodes + size, failures + len(failed)
             if failures >= wanted or episodes >= cap:
                 return waves, kept
-            rate = max(failures / episodes, 1 / episodes)  # no failure yet: assume one more per wave's worth
+            rate = max(failures / episodes, 1 / episodes)  # no failure yet: size the wave as if one had failed
             size = min(cap - episodes, max(4, math.ceil(1.25 * (wanted - failures) / rate)))
 
     def qgf(self, task: str, base: StageResult, demos: StageResult, seed: int) -> StageResult:
