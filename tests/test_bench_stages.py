@@ -236,17 +236,17 @@ def test_qgf_rolls_the_base_out_in_waves_until_fifty_have_failed(tmp_path, monke
     # A base that fails one episode in five: wave 0 (100 episodes) gives 20 failures, so a second wave is sized
     # for the 30 missing ones with a 25 % margin and starts where wave 0's seeds ended.
     bench, calls = _fake_rollout_waves(tmp_path, monkeypatch, lambda seed: seed % 5 != 0)
-    waves, kept = bench.rollouts("usb", base=None)
+    kept = bench.rollouts("usb", base=None)
     start = 50_000
     assert calls == [("rollouts", 100, start), ("rollouts_w1", 188, start + 100)]
     assert [len(failed) for _, failed in kept] == [20, 30]  # exactly the 50 the protocol asks for
     assert kept[1][1][:3] == [0, 5, 10]  # the first failures of wave 1, in seed order
-    assert [w.name for w in waves] == ["rollouts", "rollouts_w1"]
+    assert [wave.name for wave, _ in kept] == ["rollouts", "rollouts_w1"]
 
 
 def test_qgf_rollouts_stop_at_the_cap_for_a_base_that_never_fails(tmp_path, monkeypatch):
     bench, calls = _fake_rollout_waves(tmp_path, monkeypatch, lambda seed: True)
-    waves, kept = bench.rollouts("usb", base=None)
+    kept = bench.rollouts("usb", base=None)
     assert sum(n for _, n, _ in calls) == 500  # QGF_ROLLOUT_CAP_FACTOR x the 50 failures wanted
     assert [offset for _, _, offset in calls] == [50_000, 50_100]  # contiguous, disjoint seeds
     assert all(not failed for _, failed in kept)
@@ -254,6 +254,6 @@ def test_qgf_rollouts_stop_at_the_cap_for_a_base_that_never_fails(tmp_path, monk
 
 def test_qgf_rollouts_are_one_wave_when_it_gives_enough_failures(tmp_path, monkeypatch):
     bench, calls = _fake_rollout_waves(tmp_path, monkeypatch, lambda seed: seed % 2 == 0)
-    waves, kept = bench.rollouts("usb", base=None)
+    kept = bench.rollouts("usb", base=None)
     assert calls == [("rollouts", 100, 50_000)]  # the original stage, whose cache key is unchanged
     assert len(kept[0][1]) == 50

@@ -263,28 +263,27 @@ class Benchmark:
         return self._stage(f"bc:{task}:s{seed}", self._task_dir(task) / "baselines" / f"interv_bc_s{seed}", inputs,
                            build)
 
-    def rollouts(self, task: str, base: StageResult) -> tuple[list[StageResult], list[tuple[StageResult, list[int]]]]:
+    def rollouts(self, task: str, base: StageResult) -> list[tuple[StageResult, list[int]]]:
         """Frozen-base rollouts in waves until `failed_rollouts` of them have failed, or the cap is reached.
 
         Wave 0 rolls out twice the failures wanted. A strong base fails rarely, so each later wave is sized from
         the failure rate seen so far (with a margin) and starts where the previous one's seeds ended; every wave
-        is its own cached stage. Returns the waves and, per wave, the failed episodes kept (in seed order).
+        is its own cached stage. Returns each wave with the failed episodes kept from it (in seed order).
         """
         p = self.preset
         wanted, cap = p.failed_rollouts, max(p.failed_rollouts * QGF_ROLLOUT_CAP_FACTOR, 4)
-        waves, kept, episodes, failures = [], [], 0, 0
+        kept, episodes, failures = [], 0, 0
         size = max(p.failed_rollouts * 2, 4)
         while True:
-            name = "rollouts" if not waves else f"rollouts_w{len(waves)}"  # wave 0 keeps its original stage
+            name = "rollouts" if not kept else f"rollouts_w{len(kept)}"  # wave 0 keeps its original stage
             wave = self.takeovers(task, base, n_episodes=size, name=name, max_takeovers=0,
                                   seed_offset=QGF_ROLLOUT_SEED_OFFSET + episodes, require_takeover=False)
-            waves.append(wave)
             per_episode = json.loads((wave.path / "dataset" / "meta" / "prefflow_takeovers.json").read_text())
             failed = [i for i, ep in enumerate(per_episode["per_episode"]) if not ep["success"]][: wanted - failures]
             kept.append((wave, failed))
             episodes, failures = episodes + size, failures + len(failed)
             if failures >= wanted or episodes >= cap:
-                return waves, kept
+                return kept
             rate = max(failures / episodes, 1 / episodes)  # no failure yet: size the wave as if one had failed
             size = min(cap - episodes, max(4, math.ceil(1.25 * (wanted - failures) / rate)))
 
@@ -292,11 +291,11 @@ class Benchmark:
         from .datasets import outcome_dataset
 
         p = self.preset
-        waves, kept = self.rollouts(task, base)
-        inputs = {"base": base.key, "demos": demos.key, "rollouts": [w.key for w in waves], "steps": p.scorer_steps,
+        kept = self.rollouts(task, base)
+        # One wave keeps the key a single-wave run has always had, so its cached critic stays valid.
+        wave_keys = kept[0][0].key if len(kept) == 1 else [wave.key for wave, _ in kept]
+        inputs = {"base": base.key, "demos": demos.key, "rollouts": wave_keys, "steps": p.scorer_steps,
                   "seed": seed, "config": _file_hash(SCORER_CONFIG)}
-        if len(waves) == 1:  # one wave: the key a single-wave run has always had, so its cached critic stays valid
-            inputs["rollouts"] = waves[0].key
 
         def build(tmp: Path) -> dict:
             sources = [(demos.path / "dataset", 1.0, None)]
@@ -308,7 +307,8 @@ class Benchmark:
                                  threads=SCORER_THREADS)
             (tmp / "model").symlink_to(ckpt.relative_to(tmp))
             return {**info, "failed_rollouts_used": sum(len(f) for _, f in kept),
-                    "rollout_episodes": sum(w.info.get("episodes", 0) for w in waves), "rollout_waves": len(waves)}
+                    "rollout_episodes": sum(wave.info.get("episodes", 0) for wave, _ in kept),
+                    "rollout_waves": len(kept)}
 
         return self._stage(f"qgf:{task}:s{seed}", self._task_dir(task) / "baselines" / f"qgf_s{seed}", inputs,
                            build)
