@@ -3,6 +3,9 @@
     python benchmarks/latency.py [--repeats 50] [--batch-sizes 1,4,16] [--threads 2] [--no-compile]
 
 "guided+compile" is `compile_guidance=True`; its one-off compile happens in the warm-up and is reported apart.
+"prefix" is the base's prefix pass alone (`PI05Backbone.encode`); "5× steps" is what reranking would cost if its
+5 candidates' flow steps took 5 times the base's, i.e. (prefix + 5 · (base − prefix)) / base: the floor for
+reranking once the CPU is saturated, since the prefix is shared but the candidates' arithmetic is not.
 """
 
 from __future__ import annotations
@@ -30,7 +33,11 @@ def main() -> None:
     rows, results, compile_s = [], {}, {}
     for bs in map(int, args.batch_sizes.split(",")):
         batch = pre(raw_batch(bs))
-        timings = {}
+        def encode():
+            with torch.inference_mode():
+                policy.backbone.encode(batch)
+
+        timings = {"prefix": timeit(encode, args.repeats)}
         modes = [("base", "base", False), ("guided", "guided", False), ("rerank", "rerank", False)]
         if not args.no_compile:
             modes.append(("guided+compile", "guided", True))
@@ -49,17 +56,19 @@ def main() -> None:
             timings[name] = timeit(call, args.repeats)
         policy.config.compile_guidance = False
         base = timings["base"]["median_ms"]
+        prefix = timings["prefix"]["median_ms"]
         results[bs] = timings
         compiled_cells = ([timings["guided+compile"]["median_ms"], timings["guided+compile"]["median_ms"] / base]
                           if not args.no_compile else ["—", "—"])
-        rows.append([bs, base, timings["guided"]["median_ms"], compiled_cells[0], timings["rerank"]["median_ms"],
-                     timings["guided"]["median_ms"] / base, compiled_cells[1], timings["rerank"]["median_ms"] / base,
+        rows.append([bs, prefix, base, timings["guided"]["median_ms"], compiled_cells[0],
+                     timings["rerank"]["median_ms"], timings["guided"]["median_ms"] / base, compiled_cells[1],
+                     timings["rerank"]["median_ms"] / base, (prefix + 5 * (base - prefix)) / base,
                      f"{timings['base']['p10_ms']:.1f}–{timings['base']['p90_ms']:.1f}",
                      f"{timings['guided']['p10_ms']:.1f}–{timings['guided']['p90_ms']:.1f}"])
     print_table(f"Chunk latency, pi05_small, {policy.backbone.num_inference_steps} flow steps, "
                 f"{torch.get_num_threads()} threads, {args.repeats} runs after 3 warm-up (median ms)",
-                ["batch", "base", "guided", "guided+compile", "rerank 5", "guided/base", "compiled/base",
-                 "rerank/base", "base p10–p90", "guided p10–p90"], rows)
+                ["batch", "prefix", "base", "guided", "guided+compile", "rerank 5", "guided/base", "compiled/base",
+                 "rerank/base", "5× steps", "base p10–p90", "guided p10–p90"], rows)
     if compile_s:
         print("\none-off compile of ∇F (s): " + ", ".join(f"batch {b}: {s:.0f}" for b, s in compile_s.items()))
     print(f"\npeak RSS: {peak_rss_mib():.0f} MiB")
