@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import random
 import resource
 import statistics
 import tempfile
@@ -64,6 +65,25 @@ def timeit(fn, repeats: int, warmup: int = 3) -> dict:
         samples.append(1000 * (time.perf_counter() - start))
     return {"median_ms": statistics.median(samples), "p10_ms": float(np.percentile(samples, 10)),
             "p90_ms": float(np.percentile(samples, 90)), "repeats": repeats}
+
+
+def timeit_interleaved(calls: dict, repeats: int, warmup: int = 3) -> dict:
+    """`timeit` for several functions at once: each round runs every function once, in a fresh random order, so
+    that they share the machine's slow spells and none always runs right after the same (cache-evicting) one."""
+    for fn in calls.values():
+        for _ in range(warmup):
+            fn()
+    samples = {name: [] for name in calls}
+    order, rng = list(calls), random.Random(0)
+    for _ in range(repeats):
+        rng.shuffle(order)
+        for name in order:
+            fn = calls[name]
+            start = time.perf_counter()
+            fn()
+            samples[name].append(1000 * (time.perf_counter() - start))
+    return {name: {"median_ms": statistics.median(s), "p10_ms": float(np.percentile(s, 10)),
+                   "p90_ms": float(np.percentile(s, 90)), "repeats": repeats} for name, s in samples.items()}
 
 
 def peak_rss_mib() -> float:

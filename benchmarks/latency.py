@@ -16,7 +16,7 @@ import time
 
 import torch
 
-from common import peak_rss_mib, print_table, raw_batch, small_setup, timeit
+from common import peak_rss_mib, print_table, raw_batch, small_setup, timeit_interleaved
 
 
 def main() -> None:
@@ -33,27 +33,36 @@ def main() -> None:
     rows, results, compile_s = [], {}, {}
     for bs in map(int, args.batch_sizes.split(",")):
         batch = pre(raw_batch(bs))
+
         def encode():
             with torch.inference_mode():
                 policy.backbone.encode(batch)
 
-        timings = {"prefix": timeit(encode, args.repeats)}
-        modes = [("base", "base", False), ("guided", "guided", False), ("rerank", "rerank", False)]
+        modes = [("prefix", None, False), ("base", "base", False), ("guided", "guided", False),
+                 ("rerank", "rerank", False)]
         if not args.no_compile:
             modes.append(("guided+compile", "guided", True))
-        for name, mode, compiled in modes:
-            policy.config.inference_mode = mode
-            policy.config.compile_guidance = compiled
+
+        def call_for(mode, compiled):
+            if mode is None:
+                return encode
 
             def call():
+                policy.config.inference_mode = mode
+                policy.config.compile_guidance = compiled
                 with torch.inference_mode():
                     policy.predict_action_chunk(batch)
 
-            if compiled:
-                start = time.perf_counter()
-                call()  # compiles for this batch size
-                compile_s[bs] = time.perf_counter() - start
-            timings[name] = timeit(call, args.repeats)
+            return call
+
+        calls = {name: call_for(mode, compiled) for name, mode, compiled in modes}
+        if not args.no_compile:
+            start = time.perf_counter()
+            calls["guided+compile"]()  # compiles for this batch size
+            compile_s[bs] = time.perf_counter() - start
+        # Interleaved, in a shuffled order per round, so that a slow spell of this shared machine hits every mode
+        # alike; the ratios come from the medians.
+        timings = timeit_interleaved(calls, args.repeats)
         policy.config.compile_guidance = False
         base = timings["base"]["median_ms"]
         prefix = timings["prefix"]["median_ms"]
@@ -66,11 +75,12 @@ def main() -> None:
                      f"{timings['base']['p10_ms']:.1f}–{timings['base']['p90_ms']:.1f}",
                      f"{timings['guided']['p10_ms']:.1f}–{timings['guided']['p90_ms']:.1f}"])
     print_table(f"Chunk latency, pi05_small, {policy.backbone.num_inference_steps} flow steps, "
-                f"{torch.get_num_threads()} threads, {args.repeats} runs after 3 warm-up (median ms)",
+                f"{torch.get_num_threads()} threads, {args.repeats} interleaved runs after 3 warm-up (median ms)",
                 ["batch", "prefix", "base", "guided", "guided+compile", "rerank 5", "guided/base", "compiled/base",
                  "rerank/base", "5× steps", "base p10–p90", "guided p10–p90"], rows)
     if compile_s:
-        print("\none-off compile of ∇F (s): " + ", ".join(f"batch {b}: {s:.0f}" for b, s in compile_s.items()))
+        print("\none-off compile of the guidance step (s): "
+              + ", ".join(f"batch {b}: {s:.0f}" for b, s in compile_s.items()))
     print(f"\npeak RSS: {peak_rss_mib():.0f} MiB")
     if args.json:
         with open(args.json, "w") as fh:

@@ -7,8 +7,9 @@ Builds LeRobot's `PI05Policy` from its default config (PaliGemma 2B + Gemma 300M
 200 prompt tokens) with random weights, wraps its `PI05Backbone`, and times `sample_guided_chunk` at λ = 0 (the
 base) and λ = 1 with a width-256 scorer, plus reranking 5 candidates. Each timed call is one whole chunk: the
 prefix pass and 10 flow steps. `--scaling-batch 16` also times a base chunk at batch 16: 16 × (batch-1 time) /
-(batch-16 time) is the speed-up that batched robot-chunk sampling can give the pairs converter (target ≥ 5). On CPU, bfloat16 matmuls need AMX or AVX-512-BF16 to be fast; building the model
-needs about 18 GiB of RAM (pi05 is built in float32, then cast).
+(batch-16 time) is the speed-up that batched robot-chunk sampling can give the pairs converter (target ≥ 5).
+On CPU, bfloat16 matmuls need AMX or AVX-512-BF16 to be fast; building the model needs about 18 GiB of RAM
+(pi05 is built in float32, then cast).
 """
 
 from __future__ import annotations

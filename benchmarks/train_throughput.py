@@ -98,8 +98,9 @@ def main() -> None:
     cache = policy._feature_cache
     print_table(f"Scorer training, batch {args.batch_size}, base {label}, scorer width {args.scorer_width}, "
                 f"{torch.get_num_threads()} threads",
-                ["", "steps/s", "ratio"], [["without cache", without, 1.0], ["with cache", with_cache,
-                                                                             with_cache / without]])
+                ["", "steps/s", "s/step", "ratio"],
+                [["without cache", f"{without:.4g}", f"{1 / without:.4g}", 1.0],
+                 ["with cache", f"{with_cache:.4g}", f"{1 / with_cache:.4g}", with_cache / without]])
     print(f"\nbase written in {write_s:.0f} s; loaded + cache built in {load_and_cache_s:.1f} s for {len(dataset)} "
           f"frames; {cache.bytes_per_frame / 1024:.1f} KiB/frame ({cache.meta['tokens']} tokens × "
           f"{cache.meta['dim']} × {cache.meta['dtype']}); peak RSS {peak_rss_mib():.0f} MiB")

@@ -33,52 +33,90 @@ class GuidanceStats:
     clipped_steps: int = 0  # (sample, step) pairs whose guidance norm was capped
 
 
-GradientFn = Callable[[Tensor, Tensor, Tensor, "list[tuple[Tensor, Tensor]] | None"], Tensor]
-
-
-def compiled_gradient_fn(scorer: PreferenceScorer) -> GradientFn:
-    """∇_a F as one `torch.compile`d function (`torch.func.grad` of the summed score), for guidance.
-
-    Eager autograd runs the scorer's ~25 small ops and their backward one by one; on CPU that dispatch overhead,
-    not arithmetic, is most of the guidance cost (see docs/benchmarks.md). Compiling fuses forward and backward.
-    The first call per input shape compiles (20 s on 2 CPU cores, needs a C++ compiler); the
-    result matches eager autograd to float precision (tests/test_guidance.py).
-    """
-    from torch.func import grad
-
-    def total_score(actions: Tensor, context: Tensor, context_mask: Tensor, *kv_flat: Tensor) -> Tensor:
-        keys_values = list(zip(kv_flat[0::2], kv_flat[1::2])) if kv_flat else None
-        return scorer(context, context_mask, actions, keys_values=keys_values).sum()
-
-    compiled = torch.compile(grad(total_score), dynamic=False, fullgraph=True)
-
-    def gradient(actions, context, context_mask, keys_values=None):
-        kv_flat = [t for pair in keys_values for t in pair] if keys_values is not None else []
-        return compiled(actions, context, context_mask, *kv_flat)
-
-    return gradient
-
-
 def preference_gradient(
     scorer: PreferenceScorer, context: Tensor, context_mask: Tensor, actions: Tensor,
-    keys_values: list[tuple[Tensor, Tensor]] | None = None, gradient_fn: GradientFn | None = None,
+    keys_values: list[tuple[Tensor, Tensor]] | None = None,
 ) -> Tensor:
     """∇_a F(s, a) for actions (B, K, A), computed even inside `torch.inference_mode()` (lerobot-eval uses it).
 
     Inference-mode tensors cannot enter an autograd graph, so those are cloned outside inference mode.
-    `gradient_fn` (for example `compiled_gradient_fn(scorer)`) replaces eager autograd.
     """
     def usable(t: Tensor) -> Tensor:
         return t.clone() if t.is_inference() else t
 
     with torch.inference_mode(False), torch.enable_grad():
-        if gradient_fn is not None:
-            return gradient_fn(actions.clone(), usable(context), usable(context_mask), keys_values)
         _, grads = score_and_gradient(
             scorer, usable(context), usable(context_mask), actions.clone(), create_graph=False,
             keys_values=keys_values,
         )
     return grads
+
+
+def guide_velocity(
+    gradient: Callable[[Tensor], Tensor], x_t: Tensor, t: Tensor, v: Tensor, num_scored_steps: int, action_dim: int,
+    guidance_weight: float | Tensor, max_guidance_norm: float | Tensor | None = None,
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """One flow step's guidance: v' = v − λ·∇F(â0), â0 = x_t − t·v, on the first K steps and real dims only.
+
+    `gradient(â0[:, :K, :A])` returns ∇F; v is a constant. A sample whose step is not finite is left unguided;
+    with `max_guidance_norm` each sample's step λ·∇F is scaled down to at most that norm.
+
+    Returns:
+        v' (B, H, padded_A), ‖∇F‖ per sample (NaN where not finite), finite (B,) and clipped (B,) flags.
+    """
+    k, a = num_scored_steps, action_dim
+    clean = x_t[:, :k, :a] - t[:, None, None] * v[:, :k, :a]
+    grads = gradient(clean)
+    step = guidance_weight * grads
+    finite = torch.isfinite(step).flatten(1).all(dim=1)
+    step = torch.where(finite[:, None, None], step, torch.zeros_like(step))
+    clipped = torch.zeros_like(finite)
+    if max_guidance_norm is not None:
+        norms = step.flatten(1).norm(dim=1)
+        clipped = norms > max_guidance_norm
+        step = step * (max_guidance_norm / norms.clamp_min(1e-12)).clamp(max=1.0)[:, None, None]
+    guided = v.clone()
+    guided[:, :k, :a] = v[:, :k, :a] - step.to(v.dtype)
+    grad_norms = torch.where(finite, grads.flatten(1).norm(dim=1), torch.nan)
+    return guided, grad_norms, finite, clipped
+
+
+class CompiledGuidance:
+    """`guide_velocity` with ∇F as `torch.func.grad`, all in one `torch.compile`d graph, for `compile_guidance`.
+
+    On CPU, eager guidance runs the scorer's ~25 small ops, their backward and ~15 ops around them one by one, and
+    that dispatch overhead, not arithmetic, is its cost (docs/benchmarks.md). One graph fuses all of it. λ and the
+    norm cap enter as tensors, so changing them does not recompile; the first call per input shape compiles
+    (about 20 s on 2 CPU cores; needs a C++ compiler). Matches eager autograd to float precision
+    (tests/test_guidance.py).
+    """
+
+    def __init__(self, scorer: PreferenceScorer):
+        from torch.func import grad
+
+        def total_score(actions: Tensor, context: Tensor, context_mask: Tensor, *kv_flat: Tensor) -> Tensor:
+            keys_values = list(zip(kv_flat[0::2], kv_flat[1::2])) if kv_flat else None
+            return scorer(context, context_mask, actions, keys_values=keys_values).sum()
+
+        score_gradient = grad(total_score)
+
+        def step(x_t, t, v, weight, max_norm, k: int, a: int, context, context_mask, *kv_flat):
+            return guide_velocity(lambda clean: score_gradient(clean, context, context_mask, *kv_flat),
+                                  x_t, t, v, k, a, weight, max_norm)
+
+        self._step = torch.compile(step, dynamic=False, fullgraph=True)
+
+    def __call__(self, x_t: Tensor, t: Tensor, v: Tensor, num_scored_steps: int, action_dim: int,
+                 guidance_weight: float, max_guidance_norm: float | None, context: Tensor, context_mask: Tensor,
+                 keys_values: list[tuple[Tensor, Tensor]] | None) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        kv_flat = [t for pair in keys_values for t in pair] if keys_values is not None else []
+        with torch.inference_mode(False), torch.enable_grad():
+            weight = torch.tensor(guidance_weight, dtype=v.dtype, device=v.device)
+            # No cap is a cap at infinity: the scale is then exactly 1, so the step is unchanged.
+            max_norm = torch.tensor(float("inf") if max_guidance_norm is None else max_guidance_norm,
+                                    device=v.device)
+            return self._step(x_t, t, v, weight, max_norm, num_scored_steps, action_dim, context, context_mask,
+                              *kv_flat)
 
 
 def make_guided_denoise_fn(
@@ -89,9 +127,12 @@ def make_guided_denoise_fn(
     num_scored_steps: int,
     max_guidance_norm: float | None = None,
     stats: GuidanceStats | None = None,
-    gradient_fn: GradientFn | None = None,
+    compiled: CompiledGuidance | None = None,
 ) -> Callable[[Tensor, Tensor], Tensor]:
-    """The `denoise_fn(x_t, t) → v'` that `euler_integrate` calls once per flow step."""
+    """The `denoise_fn(x_t, t) → v'` that `euler_integrate` calls once per flow step.
+
+    `compiled` (a `CompiledGuidance` of this scorer) runs each step's guidance as one compiled graph.
+    """
     if guidance_weight == 0.0:
         return lambda x_t, t: backbone.velocity(encoded, x_t, t)
 
@@ -106,22 +147,18 @@ def make_guided_denoise_fn(
 
     def guided_velocity(x_t: Tensor, t: Tensor) -> Tensor:
         v = backbone.velocity(encoded, x_t, t)  # (B, H, padded_A), frozen
-        clean = x_t - t[:, None, None] * v  # â0
-        grads = preference_gradient(scorer, context, mask, clean[:, :k, :a], keys_values, gradient_fn)  # (B, K, A)
-        step = guidance_weight * grads
-        finite = torch.isfinite(step).flatten(1).all(dim=1)
-        step = torch.where(finite[:, None, None], step, torch.zeros_like(step))
-        norms = step.flatten(1).norm(dim=1)
-        if max_guidance_norm is not None:
-            scale = (max_guidance_norm / norms.clamp_min(1e-12)).clamp(max=1.0)
-            step = step * scale[:, None, None]
+        if compiled is not None:
+            guided, grad_norms, finite, clipped = compiled(x_t, t, v, k, a, guidance_weight, max_guidance_norm,
+                                                           context, mask, keys_values)
+        else:
+            guided, grad_norms, finite, clipped = guide_velocity(
+                lambda clean: preference_gradient(scorer, context, mask, clean, keys_values),
+                x_t, t, v, k, a, guidance_weight, max_guidance_norm,
+            )
         if stats is not None:
             stats.non_finite_steps += int((~finite).sum())
-            if max_guidance_norm is not None:
-                stats.clipped_steps += int((norms > max_guidance_norm).sum())
-            stats.grad_norms.append(torch.where(finite, grads.flatten(1).norm(dim=1), torch.nan).detach().cpu())
-        guided = v.clone()
-        guided[:, :k, :a] = v[:, :k, :a] - step.to(v.dtype)
+            stats.clipped_steps += int(clipped.sum())
+            stats.grad_norms.append(grad_norms.detach().cpu())
         return guided
 
     return guided_velocity
@@ -137,13 +174,13 @@ def sample_guided_chunk(
     num_steps: int | None = None,
     max_guidance_norm: float | None = None,
     stats: GuidanceStats | None = None,
-    gradient_fn: GradientFn | None = None,
+    compiled: CompiledGuidance | None = None,
 ) -> Tensor:
     """Sample one chunk per observation, (B, H, padded_A), in normalised action coordinates."""
     if noise is None:
         noise = backbone.sample_noise(encoded.batch_size, encoded.tokens.device)
     denoise_fn = make_guided_denoise_fn(
-        backbone, encoded, scorer, guidance_weight, num_scored_steps, max_guidance_norm, stats, gradient_fn
+        backbone, encoded, scorer, guidance_weight, num_scored_steps, max_guidance_norm, stats, compiled
     )
     with torch.no_grad():
         return euler_integrate(denoise_fn, noise, num_steps or backbone.num_inference_steps)

@@ -153,7 +153,38 @@ def test_compiled_guidance_matches_eager_autograd(policy, batch):
             again = policy.predict_action_chunk(batch, noise=noise.clone())
         finally:
             policy.config.compile_guidance = False
-    assert policy._compiled_gradient is not None
+    assert policy._compiled_step is not None
     assert not torch.equal(eager, policy.base.predict_action_chunk(batch, noise=noise.clone()))  # guidance acted
     torch.testing.assert_close(compiled, eager, rtol=1e-4, atol=1e-5)
     assert torch.equal(compiled, again)
+
+
+@pytest.mark.skipif(shutil.which("c++") is None and shutil.which("g++") is None, reason="needs a C++ compiler")
+def test_compiled_guidance_step_matches_eager_with_a_cap_and_a_new_weight_without_recompiling(policy, batch):
+    """λ and the norm cap are tensor inputs of the compiled graph: changing them reuses it and stays exact."""
+    from torch._dynamo.utils import counters
+
+    from lerobot_prefflow.guidance import CompiledGuidance, guide_velocity, preference_gradient
+
+    backbone, scorer = policy.backbone, policy.scorer
+    encoded = backbone.encode(batch)
+    with torch.no_grad():
+        context = scorer.project_context(encoded.tokens)
+        keys_values = scorer.precompute_keys_values(context)
+    x_t, t = torch.randn(4, 50, 32, generator=torch.Generator().manual_seed(1)), torch.full((4,), 0.7)
+    v = backbone.velocity(encoded, x_t, t)
+    compiled = CompiledGuidance(scorer)
+    before = counters["stats"]["unique_graphs"]
+    compiled(x_t, t, v, 10, 4, 1.0, None, context, encoded.mask, keys_values)
+    graphs = counters["stats"]["unique_graphs"]
+    assert graphs == before + 1  # compiled once for this shape
+    uncapped = compiled(x_t, t, v, 10, 4, 3.0, None, context, encoded.mask, keys_values)[0]
+    half_smallest_step = 0.5 * (uncapped - v)[:, :10, :4].flatten(1).norm(dim=1).min().item()
+    for weight, cap in [(0.5, None), (3.0, half_smallest_step)]:
+        got = compiled(x_t, t, v, 10, 4, weight, cap, context, encoded.mask, keys_values)
+        want = guide_velocity(lambda clean: preference_gradient(scorer, context, encoded.mask, clean, keys_values),
+                              x_t, t, v, 10, 4, weight, cap)
+        for g, w in zip(got, want, strict=True):
+            torch.testing.assert_close(g, w, rtol=1e-4, atol=1e-6)
+    assert bool(got[3].all())  # the cap clipped every sample
+    assert counters["stats"]["unique_graphs"] == graphs

@@ -41,7 +41,7 @@ from ...data.schema import (
 )
 from ...feature_cache import stop_decoding_videos
 from ...hub import PrefflowHubMixin
-from ...guidance import GuidanceStats, compiled_gradient_fn, rerank_chunks, sample_guided_chunk
+from ...guidance import CompiledGuidance, GuidanceStats, rerank_chunks, sample_guided_chunk
 from ...losses import (
     bradley_terry_loss,
     gradient_cap_loss,
@@ -281,20 +281,21 @@ class PrefflowPolicy(PrefflowHubMixin, PreTrainedPolicy):
             chunk = sample_guided_chunk(
                 self.backbone, encoded, self.scorer, cfg.guidance_weight, cfg.scored_steps, noise=noise,
                 num_steps=steps, max_guidance_norm=cfg.max_guidance_norm, stats=self.last_guidance_stats,
-                gradient_fn=self._guidance_gradient_fn(),
+                compiled=self._compiled_guidance(),
             )
             if self.last_guidance_stats.non_finite_steps:
                 logger.warning("prefflow: %d flow steps had a non-finite ∇F and were left unguided.",
                                self.last_guidance_stats.non_finite_steps)
         return chunk[:, :, : self.backbone.action_dim]
 
-    def _guidance_gradient_fn(self):
-        """The compiled ∇F when `compile_guidance` is on (built once: compiled code is cached per input shape)."""
+    def _compiled_guidance(self) -> CompiledGuidance | None:
+        """The compiled guidance step when `compile_guidance` is on (built once: compiled code is cached per input
+        shape)."""
         if not self.config.compile_guidance:
             return None
-        if getattr(self, "_compiled_gradient", None) is None:
-            self._compiled_gradient = compiled_gradient_fn(self.scorer)
-        return self._compiled_gradient
+        if getattr(self, "_compiled_step", None) is None:
+            self._compiled_step = CompiledGuidance(self.scorer)
+        return self._compiled_step
 
     @torch.no_grad()
     def select_action(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
