@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from common import CAMERAS, print_table
+from common import CAMERAS, peak_rss_mib, print_table
 
 
 def main() -> None:
@@ -52,7 +52,8 @@ def main() -> None:
                 ["", "windows/s", "ratio"], [["one at a time", single_rate, 1.0],
                                               [f"batched ({args.batch_size})", batched_rate,
                                                batched_rate / single_rate]])
-    print(f"\nmax |batched − single| = {diff:.2e} (same seeds; float rounding of batched matmuls)")
+    print(f"\nmax |batched − single| = {diff:.2e} (same seeds; float rounding of batched matmuls); "
+          f"peak RSS {peak_rss_mib():.0f} MiB")
 
 
 if __name__ == "__main__":

@@ -56,8 +56,9 @@ class PrefflowConfig(PreTrainedConfig):
     max_guidance_norm: float | None = None  # optional cap on ‖λ∇F‖ per flow step
     rerank_candidates: int = 5
     num_inference_steps: int | None = None  # None: the base's own
-    # torch.compile ∇F for guided sampling: about half the scorer time per flow step on CPU, at a one-off
-    # compile on the first chunk (20 s on 2 cores; a few s per further batch size). Needs a C++ compiler.
+    # torch.compile each flow step's guidance (∇F, finite check, cap, update) into one graph: 1.4-1.9x cheaper on
+    # CPU, at a one-off compile on the first chunk (20 s on 2 cores; a few s per further batch size). Needs a C++
+    # compiler.
     compile_guidance: bool = False
     n_action_steps: int = 10  # actions executed per chunk before replanning
 
