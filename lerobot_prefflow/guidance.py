@@ -109,7 +109,7 @@ class CompiledGuidance:
     def __call__(self, x_t: Tensor, t: Tensor, v: Tensor, num_scored_steps: int, action_dim: int,
                  guidance_weight: float, max_guidance_norm: float | None, context: Tensor, context_mask: Tensor,
                  keys_values: list[tuple[Tensor, Tensor]] | None) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-        kv_flat = [t for pair in keys_values for t in pair] if keys_values is not None else []
+        kv_flat = [kv for pair in keys_values for kv in pair] if keys_values is not None else []
         with torch.inference_mode(False), torch.enable_grad():
             weight = torch.tensor(guidance_weight, dtype=v.dtype, device=v.device)
             # No cap is a cap at infinity: the scale is then exactly 1, so the step is unchanged.
