@@ -67,9 +67,17 @@ def timeit(fn, repeats: int, warmup: int = 3) -> dict:
             "p90_ms": float(np.percentile(samples, 90)), "repeats": repeats}
 
 
-def timeit_interleaved(calls: dict, repeats: int, warmup: int = 3) -> dict:
+def elapsed_ms(fn) -> float:
+    """Wall-clock milliseconds of one call of `fn`."""
+    start = time.perf_counter()
+    fn()
+    return 1000 * (time.perf_counter() - start)
+
+
+def timeit_interleaved(calls: dict, repeats: int, warmup: int = 3, clock=elapsed_ms) -> dict:
     """`timeit` for several functions at once: each round runs every function once, in a fresh random order, so
-    that they share the machine's slow spells and none always runs right after the same (cache-evicting) one."""
+    that they share the machine's slow spells and none always runs right after the same (cache-evicting) one.
+    `clock(fn)` times one call (for example with CUDA events)."""
     for fn in calls.values():
         for _ in range(warmup):
             fn()
@@ -78,12 +86,10 @@ def timeit_interleaved(calls: dict, repeats: int, warmup: int = 3) -> dict:
     for _ in range(repeats):
         rng.shuffle(order)
         for name in order:
-            fn = calls[name]
-            start = time.perf_counter()
-            fn()
-            samples[name].append(1000 * (time.perf_counter() - start))
+            samples[name].append(clock(calls[name]))
     return {name: {"median_ms": statistics.median(s), "p10_ms": float(np.percentile(s, 10)),
-                   "p90_ms": float(np.percentile(s, 90)), "repeats": repeats} for name, s in samples.items()}
+                   "p90_ms": float(np.percentile(s, 90)), "min_ms": min(s), "max_ms": max(s), "repeats": repeats}
+            for name, s in samples.items()}
 
 
 def peak_rss_mib() -> float:

@@ -17,10 +17,11 @@ from __future__ import annotations
 import argparse
 import json
 import resource
-import statistics
 import time
 
 import torch
+
+from common import elapsed_ms, timeit_interleaved
 
 
 def main() -> None:
@@ -66,17 +67,15 @@ def main() -> None:
 
     batch = make_batch(b)
 
-    def elapsed_ms(fn) -> float:
-        if device.type != "cuda":
-            start = time.perf_counter()
-            fn()
-            return 1000 * (time.perf_counter() - start)
+    def cuda_elapsed_ms(fn) -> float:
         start, end = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
         start.record()
         fn()
         end.record()
         torch.cuda.synchronize()
         return start.elapsed_time(end)
+
+    clock = cuda_elapsed_ms if device.type == "cuda" else elapsed_ms
 
     def chunk(lam: float):
         with torch.inference_mode():
@@ -87,21 +86,16 @@ def main() -> None:
             rerank_chunks(backbone, backbone.encode(batch), scorer, 5, 10)
 
     modes = {"base": lambda: chunk(0.0), "guided": lambda: chunk(1.0), "rerank5": rerank}
-    for fn in modes.values():
-        for _ in range(warmup):
-            fn()
-    # Interleaved (base, guided, rerank, base, ...) so that a slow spell of a shared machine hits every mode.
-    samples: dict[str, list[float]] = {name: [] for name in modes}
-    for _ in range(args.repeats):
-        for name, fn in modes.items():
-            samples[name].append(elapsed_ms(fn))
-
+    # Interleaved in a shuffled order per round, so that a slow spell of a shared machine hits every mode.
+    timings = timeit_interleaved(modes, args.repeats, warmup, clock=clock)
+    with torch.inference_mode():
+        prefix_tokens = int(backbone.encode(batch).tokens.shape[1])
     res = {"device": torch.cuda.get_device_name() if device.type == "cuda" else f"cpu ({torch.get_num_threads()} "
            "threads)", "batch": b, "repeats": args.repeats, "warmup": warmup, "build_s": build_s,
-           "params_B": sum(p.numel() for p in policy.parameters()) / 1e9, "prefix_tokens": None}
-    for name, values in samples.items():
-        res[f"{name}_ms"] = statistics.median(values)
-        res[f"{name}_ms_min_max"] = [min(values), max(values)]
+           "params_B": sum(p.numel() for p in policy.parameters()) / 1e9, "prefix_tokens": prefix_tokens}
+    for name, t in timings.items():
+        res[f"{name}_ms"] = t["median_ms"]
+        res[f"{name}_ms_min_max"] = [t["min_ms"], t["max_ms"]]
     if args.scaling_batch:
         big = make_batch(args.scaling_batch)
 
@@ -109,15 +103,11 @@ def main() -> None:
             with torch.inference_mode():
                 sample_guided_chunk(backbone, backbone.encode(big), scorer, 0.0, 10)
 
-        for _ in range(warmup):
-            big_chunk()
-        values = [elapsed_ms(big_chunk) for _ in range(args.repeats)]
-        res[f"base_batch{args.scaling_batch}_ms"] = statistics.median(values)
-        res["batched_sampling_speedup"] = args.scaling_batch * res["base_ms"] / b / statistics.median(values)
+        big_ms = timeit_interleaved({"big": big_chunk}, args.repeats, warmup, clock=clock)["big"]["median_ms"]
+        res[f"base_batch{args.scaling_batch}_ms"] = big_ms
+        res["batched_sampling_speedup"] = args.scaling_batch * res["base_ms"] / b / big_ms
     res["guided_over_base"] = res["guided_ms"] / res["base_ms"]
     res["rerank_over_base"] = res["rerank5_ms"] / res["base_ms"]
-    with torch.inference_mode():
-        res["prefix_tokens"] = int(backbone.encode(batch).tokens.shape[1])
     if device.type == "cuda":
         res["peak_gpu_mem_GiB"] = torch.cuda.max_memory_allocated() / 2**30
     res["peak_rss_GiB"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20

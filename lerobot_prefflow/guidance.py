@@ -157,7 +157,8 @@ def make_guided_denoise_fn(
             )
         if stats is not None:
             stats.non_finite_steps += int((~finite).sum())
-            stats.clipped_steps += int(clipped.sum())
+            if max_guidance_norm is not None:
+                stats.clipped_steps += int(clipped.sum())
             stats.grad_norms.append(grad_norms.detach().cpu())
         return guided
 
