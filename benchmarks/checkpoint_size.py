@@ -29,7 +29,7 @@ def main() -> None:
 
     with torch.device("meta"):
         real = PI05Pytorch(PI05Config(dtype="float32"))
-        scorer = PreferenceScorer(conditioning_dim=2048, action_dim=32, num_steps=10, width=256, num_heads=8)
+        scorer = PreferenceScorer(conditioning_dim=2048, action_dim=32, scored_steps=10, width=256, num_heads=8)
     base_params = sum(p.numel() for p in real.parameters())
     scorer_params = sum(p.numel() for p in scorer.parameters())
     # base weights as published (bfloat16, 2 B/param) vs the scorer saved in float32 (4 B/param)

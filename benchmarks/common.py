@@ -34,6 +34,7 @@ def small_setup(workdir: Path | None = None, **policy_overrides):
     base = workdir / "base"
     if not (base / "model.safetensors").exists():
         write_pi05_small_checkpoint(base, CAMERAS, 10, 4)
+    torch.manual_seed(0)  # the same scorer weights for every policy built here
     config = PrefflowConfig(base_path=str(base), device="cpu", push_to_hub=False,
                             output_features={"action": PolicyFeature(FeatureType.ACTION, (4,))}, **policy_overrides)
     policy = PrefflowPolicy(config)
@@ -115,16 +116,22 @@ def add_sim_policy_args(parser, split: str, episodes: int) -> None:
                         help="override the policy's num_inference_steps (prefflow-bench deploys with 1)")
 
 
-def open_sim_policy(args):
-    """(env, policy) for `add_sim_policy_args`' arguments: the policy runs as lerobot-eval runs it."""
-    from lerobot_prefflow.sim.recording import make_env
+def sim_policy(args, **overrides):
+    """The policy of `add_sim_policy_args`' arguments, run as lerobot-eval runs it, with config `overrides`
+    (`--flow-steps` sets `num_inference_steps` unless an override does)."""
     from lerobot_prefflow.sim.takeovers import LeRobotPolicyAdapter, env_config_for
 
-    env = make_env(args.task, args.split, 64, args.episode_length)
-    policy = LeRobotPolicyAdapter(args.policy_path, env_config_for(args.task, args.split, 64, args.episode_length))
     if args.flow_steps is not None:
-        policy.policy.config.num_inference_steps = args.flow_steps
-    return env, policy
+        overrides.setdefault("num_inference_steps", args.flow_steps)
+    return LeRobotPolicyAdapter(args.policy_path, env_config_for(args.task, args.split, 64, args.episode_length),
+                                overrides=overrides)
+
+
+def open_sim_policy(args, **overrides):
+    """(env, policy) for `add_sim_policy_args`' arguments; see `sim_policy`."""
+    from lerobot_prefflow.sim.recording import make_env
+
+    return make_env(args.task, args.split, 64, args.episode_length), sim_policy(args, **overrides)
 
 
 def write_json(path: str, args, rows: list) -> None:

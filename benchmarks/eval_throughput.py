@@ -32,11 +32,9 @@ def main() -> None:
     from lerobot_prefflow.sim.seeds import episode_seeds
     from lerobot_prefflow.sim.takeovers import LeRobotPolicyAdapter, env_config_for, evaluate
 
-    adapter = LeRobotPolicyAdapter(args.model, env_config_for(args.task, "deploy"))
-    if args.mode is not None:
-        adapter.policy.config.inference_mode = args.mode
-    if args.guidance_weight is not None:
-        adapter.policy.config.guidance_weight = args.guidance_weight
+    overrides = {name: value for name, value in (("inference_mode", args.mode),
+                                                 ("guidance_weight", args.guidance_weight)) if value is not None}
+    adapter = LeRobotPolicyAdapter(args.model, env_config_for(args.task, "deploy"), overrides=overrides)
     seeds = episode_seeds("validation", args.episodes)
     rows, results = [], {}
     env = make_env(args.task, "deploy")

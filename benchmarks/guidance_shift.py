@@ -14,7 +14,7 @@ from __future__ import annotations
 import argparse
 
 import numpy as np
-from common import add_sim_policy_args, open_sim_policy, write_json
+from common import add_sim_policy_args, open_sim_policy, sim_policy, write_json
 
 NEAR_PORT = 0.005  # m above the board: below this a row counts as "at or in the port"
 
@@ -32,10 +32,11 @@ def main() -> None:
 
     from lerobot_prefflow.sim.seeds import episode_seeds
 
-    env, adapter = open_sim_policy(args)
+    env, adapter = open_sim_policy(args, guidance_weight=0.0)
     sim, policy = env.unwrapped, adapter.policy
     if not hasattr(policy.config, "guidance_weight"):
         parser.error(f"--policy.path must be a prefflow checkpoint (got type {policy.config.type!r})")
+    policies = {0.0: policy, args.weight: sim_policy(args, guidance_weight=args.weight).policy}
     k = policy.config.scored_steps
     rows = []
     for seed in episode_seeds("validation", args.episodes):
@@ -53,10 +54,9 @@ def main() -> None:
                 observation = adapter.preprocessor(adapter.env_preprocessor(observation))
                 noise = policy.backbone.sample_noise(1, "cpu")
                 chunks = {}
-                for weight in (0.0, args.weight):
-                    policy.config.guidance_weight = weight
+                for weight, weighted in policies.items():
                     with torch.inference_mode():
-                        chunk = policy.predict_action_chunk(observation, noise=noise.clone())
+                        chunk = weighted.predict_action_chunk(observation, noise=noise.clone())
                     chunks[weight] = adapter.postprocessor(chunk).numpy()[0]  # (H, 4) action units
                 shift = (chunks[args.weight] - chunks[0.0])[:k].mean(0)
                 rows.append({"seed": seed, "height": float(-sim.port_errors()["insertion_depth"]),

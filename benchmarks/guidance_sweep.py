@@ -5,7 +5,8 @@ velocity field pulls a guided x_t back to its own clean estimate, so with T step
 survives (about λ/T·∇F). With one step the single guided update acts on the clean estimate whole. This script
 measures it, and two diagnostics that locate the harm when guidance does not help:
 
-- ``--mask z`` (or ``z+yaw``, ...) zeroes ∇F in those action dims (not the method: a probe of which dims hurt);
+- ``--mask z`` (or ``z+yaw``, ...) leaves those action dims unguided (``--policy.guided_dims`` without them: a
+  probe of which dims hurt);
 - ``--oracle-offset`` adds the true detector correction (privileged) to every action of the unguided policy: the
   best that a constant, local action correction could do for this base.
 
@@ -17,7 +18,7 @@ from __future__ import annotations
 
 import argparse
 
-from common import add_sim_policy_args, open_sim_policy, write_json
+from common import add_sim_policy_args, sim_policy, write_json
 
 DIMS = {"x": 0, "y": 1, "z": 2, "yaw": 3}
 
@@ -38,29 +39,25 @@ def main() -> None:
     import torch
     from tqdm import tqdm
 
-    import lerobot_prefflow.guidance as guidance
     from lerobot_prefflow.experiments.stats import wilson_interval
+    from lerobot_prefflow.sim.recording import make_env
     from lerobot_prefflow.sim.seeds import episode_seeds
 
-    keep = torch.ones(4)
-    for name in filter(None, args.mask.split("+")):
+    masked = [name for name in args.mask.split("+") if name]
+    for name in masked:
         if name not in DIMS:
             parser.error(f"--mask: unknown action dim {name!r}; use {'+'.join(DIMS)}")
-        keep[DIMS[name]] = 0.0
-    if args.mask:
-        unmasked = guidance.preference_gradient
-        guidance.preference_gradient = lambda *a, **k: unmasked(*a, **k) * keep
+    guided_dims = [d for name, d in DIMS.items() if name not in masked] if masked else None
 
-    env, policy = open_sim_policy(args)
+    env = make_env(args.task, args.split, 64, args.episode_length)
     sim = env.unwrapped
-    cfg = policy.policy.config
-    if not hasattr(cfg, "guidance_weight"):
-        parser.error(f"--policy.path must be a prefflow checkpoint (got type {cfg.type!r})")
     seeds = episode_seeds("validation", args.episodes, args.seed_offset)
     grid = [(s, 0.0) for s in args.steps] if args.oracle_offset else [(s, w) for s in args.steps for w in args.weights]
     rows = []
     for steps, weight in grid:
-        cfg.num_inference_steps, cfg.guidance_weight = steps, weight
+        policy = sim_policy(args, num_inference_steps=steps, guidance_weight=weight, guided_dims=guided_dims)
+        if policy.policy.name != "prefflow":
+            parser.error(f"--policy.path must be a prefflow checkpoint (got type {policy.policy.name!r})")
         successes = 0
         for seed in tqdm(seeds, desc=f"steps {steps} λ {weight:g}", leave=False):
             obs, _ = env.reset(seed=seed)

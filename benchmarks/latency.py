@@ -29,7 +29,13 @@ def main() -> None:
     args = parser.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
-    _, policy, pre, _ = small_setup()
+    # One policy per sampling mode, each built with its config (the same base folder, the same seeded scorer).
+    workdir, policy, pre, _ = small_setup()
+    policies = {("base", False): small_setup(workdir, inference_mode="base")[1],
+                ("guided", False): policy,
+                ("rerank", False): small_setup(workdir, inference_mode="rerank")[1]}
+    if not args.no_compile:
+        policies[("guided", True)] = small_setup(workdir, compile_guidance=True)[1]
     rows, results, compile_s = [], {}, {}
     for bs in map(int, args.batch_sizes.split(",")):
         batch = pre(raw_batch(bs))
@@ -48,10 +54,8 @@ def main() -> None:
                 return encode
 
             def call():
-                policy.config.inference_mode = mode
-                policy.config.compile_guidance = compiled
                 with torch.inference_mode():
-                    policy.predict_action_chunk(batch)
+                    policies[(mode, compiled)].predict_action_chunk(batch)
 
             return call
 
@@ -63,7 +67,6 @@ def main() -> None:
         # Interleaved, in a shuffled order per round, so that a slow spell of this shared machine hits every mode
         # alike; the ratios come from the medians.
         timings = timeit_interleaved(calls, args.repeats)
-        policy.config.compile_guidance = False
         base = timings["base"]["median_ms"]
         prefix = timings["prefix"]["median_ms"]
         results[bs] = timings

@@ -42,7 +42,7 @@ def main() -> None:
     from lerobot.policies.pi05.configuration_pi05 import PI05Config
     from lerobot.policies.pi05.modeling_pi05 import PI05Policy
 
-    from lerobot_prefflow.backbone import PI05Backbone
+    from lerobot_prefflow.backbones.pi05 import PI05Backbone
     from lerobot_prefflow.guidance import rerank_chunks, sample_guided_chunk
     from lerobot_prefflow.scorer import PreferenceScorer
 

@@ -5,18 +5,26 @@ Importing this package registers with LeRobot:
 
 - policy `prefflow` (a frozen pi05 + a trainable scorer) and its processors,
 - policy `pi05_small` (LeRobot's pi05 at laptop size, for tests and the simulated benchmark),
-- env `prefflow_insertion` (the simulated precision-insertion tasks), when its module is present.
-"""
+- env `prefflow_insertion` (the simulated precision-insertion tasks; running it needs the `[sim]` extra).
 
-import importlib.util
+It stays light (configs and processors only): models load when a policy is built, MuJoCo when an env is made.
+"""
 
 from .policies.pi05_small import PI05SmallConfig
 from .policies.pi05_small import processor_pi05_small as _pi05_small_processors  # noqa: F401  (registers steps)
 from .policies.prefflow import PrefflowConfig
 from .policies.prefflow import processor_prefflow as _prefflow_processors  # noqa: F401  (registers steps)
+from .sim import configuration as _sim_configuration  # noqa: F401  (registers the env type; no MuJoCo import)
 
-if importlib.util.find_spec("lerobot_prefflow.sim.configuration") is not None:
-    from .sim import configuration as _sim_configuration  # noqa: F401  (registers the env type)
-
-__all__ = ["PI05SmallConfig", "PrefflowConfig"]
+__all__ = ["PI05SmallConfig", "PrefflowConfig", "load_scorer"]
 __version__ = "0.1.0"
+
+
+def __getattr__(name: str):
+    # `from lerobot_prefflow import load_scorer`: loaded on first use, so that LeRobot's plugin discovery (which
+    # imports this package in every lerobot-* command) does not import the policy's model code.
+    if name == "load_scorer":
+        from .policies.prefflow.loading import load_scorer
+
+        return load_scorer
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

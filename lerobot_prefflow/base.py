@@ -1,4 +1,4 @@
-"""Find, load and fingerprint the frozen base policy that a `prefflow` scorer guides.
+"""Find, load and fingerprint the frozen base policy that a `prefflow` scorer guides, and load its processors.
 
 A scorer is only meaningful on the exact base it was trained against (it reads that base's conditioning tokens and
 its normalised action space), so the base is referenced by path or Hub id + revision, loaded strictly, checked
@@ -21,6 +21,15 @@ from safetensors import safe_open
 from lerobot.configs.policies import PreTrainedConfig
 from lerobot.policies.pi05.configuration_pi05 import PI05Config
 from lerobot.policies.pretrained import PreTrainedPolicy
+from lerobot.processor import PolicyProcessorPipeline
+from lerobot.processor.converters import (
+    batch_to_transition,
+    policy_action_to_transition,
+    transition_to_batch,
+    transition_to_policy_action,
+)
+
+from .atomic import write_text
 
 BASE_WEIGHTS = "model.safetensors"
 # Only these are read from a base or scorer repo: never a pickle.
@@ -176,9 +185,7 @@ def fingerprint_weights(weights_file: Path) -> str:
         try:
             cache[key] = fingerprint
             cache_file.parent.mkdir(parents=True, exist_ok=True)
-            tmp = cache_file.with_suffix(".tmp")
-            tmp.write_text(json.dumps(cache))
-            tmp.replace(cache_file)
+            write_text(cache_file, json.dumps(cache))
         except OSError:
             pass
     return fingerprint
@@ -240,3 +247,16 @@ def load_frozen_base(resolved: ResolvedBase, device: str | torch.device | None =
     policy.requires_grad_(False)
     policy.eval()
     return policy
+
+
+def load_base_processors(resolved: ResolvedBase) -> tuple[PolicyProcessorPipeline, PolicyProcessorPipeline]:
+    """The base checkpoint's saved pre/post-processors, loaded as lerobot-eval would load them."""
+    pre = PolicyProcessorPipeline.from_pretrained(
+        resolved.path, config_filename="policy_preprocessor.json",
+        to_transition=batch_to_transition, to_output=transition_to_batch,
+    )
+    post = PolicyProcessorPipeline.from_pretrained(
+        resolved.path, config_filename="policy_postprocessor.json",
+        to_transition=policy_action_to_transition, to_output=transition_to_policy_action,
+    )
+    return pre, post

@@ -23,6 +23,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from .atomic import partial_sibling, replace_folder
+
 CACHE_VERSION = 1
 
 
@@ -103,7 +105,7 @@ def build_cache(directory: Path, backbone, preprocessor, dataset, dtype: str = "
     directory = Path(directory)
     if (directory / "meta.json").is_file():
         return ConditioningCache(directory)
-    tmp = directory.with_name(directory.name + f".partial-{os.getpid()}")
+    tmp = partial_sibling(directory)
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
     loader = torch.utils.data.DataLoader(dataset, batch_size=batch_size, shuffle=False, num_workers=0)
@@ -125,7 +127,5 @@ def build_cache(directory: Path, backbone, preprocessor, dataset, dtype: str = "
     mask.flush()
     (tmp / "meta.json").write_text(json.dumps({"frames": n, "tokens": int(tokens.shape[1]), "dim": int(tokens.shape[2]),
                                                "dtype": dtype, "version": CACHE_VERSION}))
-    if directory.exists():
-        shutil.rmtree(directory)
-    tmp.rename(directory)
+    replace_folder(tmp, directory)
     return ConditioningCache(directory)

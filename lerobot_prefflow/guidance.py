@@ -12,7 +12,7 @@ bit-identical to pi05's. The loop itself is LeRobot's `euler_integrate`; this mo
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 import torch
@@ -20,8 +20,8 @@ from torch import Tensor
 
 from lerobot.policies.common.flow_matching import euler_integrate
 
-from .backbone import EncodedObservation, FlowBackbone
-from .scorer import PreferenceScorer, score_and_gradient
+from .backbones.protocol import EncodedObservation, FlowBackbone
+from .scoring import KeysValues, Scorer, score_and_gradient
 
 
 @dataclass
@@ -34,8 +34,8 @@ class GuidanceStats:
 
 
 def preference_gradient(
-    scorer: PreferenceScorer, context: Tensor, context_mask: Tensor, actions: Tensor,
-    keys_values: list[tuple[Tensor, Tensor]] | None = None,
+    scorer: Scorer, context: Tensor, context_mask: Tensor, actions: Tensor,
+    keys_values: KeysValues | None = None,
 ) -> Tensor:
     """∇_a F(s, a) for actions (B, K, A), computed even inside `torch.inference_mode()` (lerobot-eval uses it).
 
@@ -53,18 +53,19 @@ def preference_gradient(
 
 
 def guide_velocity(
-    gradient: Callable[[Tensor], Tensor], x_t: Tensor, t: Tensor, v: Tensor, num_scored_steps: int, action_dim: int,
+    gradient: Callable[[Tensor], Tensor], x_t: Tensor, t: Tensor, v: Tensor, scored_steps: int, action_dim: int,
     guidance_weight: float | Tensor, max_guidance_norm: float | Tensor | None = None,
 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """One flow step's guidance: v' = v − λ·∇F(â0), â0 = x_t − t·v, on the first K steps and real dims only.
 
-    `gradient(â0[:, :K, :A])` returns ∇F; v is a constant. A sample whose step is not finite is left unguided;
-    with `max_guidance_norm` each sample's step λ·∇F is scaled down to at most that norm.
+    `gradient(â0[:, :K, :A])` returns ∇F; v is a constant. λ is a scalar or one weight per real action dim (A,).
+    A sample whose step is not finite is left unguided; with `max_guidance_norm` each sample's step λ·∇F is scaled
+    down to at most that norm.
 
     Returns:
         v' (B, H, padded_A), ‖∇F‖ per sample (NaN where not finite), finite (B,) and clipped (B,) flags.
     """
-    k, a = num_scored_steps, action_dim
+    k, a = scored_steps, action_dim
     clean = x_t[:, :k, :a] - t[:, None, None] * v[:, :k, :a]
     grads = gradient(clean)
     step = guidance_weight * grads
@@ -91,7 +92,7 @@ class CompiledGuidance:
     (tests/test_guidance.py).
     """
 
-    def __init__(self, scorer: PreferenceScorer):
+    def __init__(self, scorer: Scorer):
         from torch.func import grad
 
         def total_score(actions: Tensor, context: Tensor, context_mask: Tensor, *kv_flat: Tensor) -> Tensor:
@@ -106,54 +107,60 @@ class CompiledGuidance:
 
         self._step = torch.compile(step, dynamic=False, fullgraph=True)
 
-    def __call__(self, x_t: Tensor, t: Tensor, v: Tensor, num_scored_steps: int, action_dim: int,
-                 guidance_weight: float, max_guidance_norm: float | None, context: Tensor, context_mask: Tensor,
-                 keys_values: list[tuple[Tensor, Tensor]] | None) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    def __call__(self, x_t: Tensor, t: Tensor, v: Tensor, scored_steps: int, action_dim: int,
+                 guidance_weight: float | Tensor, max_guidance_norm: float | None, context: Tensor,
+                 context_mask: Tensor,
+                 keys_values: KeysValues | None) -> tuple[Tensor, Tensor, Tensor, Tensor]:
         kv_flat = [kv for pair in keys_values for kv in pair] if keys_values is not None else []
         with torch.inference_mode(False), torch.enable_grad():
-            weight = torch.tensor(guidance_weight, dtype=v.dtype, device=v.device)
+            weight = torch.as_tensor(guidance_weight, dtype=v.dtype, device=v.device)
             # No cap is a cap at infinity: the scale is then exactly 1, so the step is unchanged.
             max_norm = torch.tensor(float("inf") if max_guidance_norm is None else max_guidance_norm,
                                     device=v.device)
-            return self._step(x_t, t, v, weight, max_norm, num_scored_steps, action_dim, context, context_mask,
+            return self._step(x_t, t, v, weight, max_norm, scored_steps, action_dim, context, context_mask,
                               *kv_flat)
 
 
 def make_guided_denoise_fn(
     backbone: FlowBackbone,
     encoded: EncodedObservation,
-    scorer: PreferenceScorer,
+    scorer: Scorer,
     guidance_weight: float,
-    num_scored_steps: int,
+    scored_steps: int,
     max_guidance_norm: float | None = None,
     stats: GuidanceStats | None = None,
     compiled: CompiledGuidance | None = None,
+    guided_dims: Sequence[int] | None = None,
 ) -> Callable[[Tensor, Tensor], Tensor]:
     """The `denoise_fn(x_t, t) → v'` that `euler_integrate` calls once per flow step.
 
     `compiled` (a `CompiledGuidance` of this scorer) runs each step's guidance as one compiled graph.
+    `guided_dims` (real action dims) restricts guidance to those dims; the others follow the base.
     """
     if guidance_weight == 0.0:
         return lambda x_t, t: backbone.velocity(encoded, x_t, t)
 
-    k, a = num_scored_steps, backbone.action_dim
+    k, a = scored_steps, backbone.action_dim
+    weight: float | Tensor = guidance_weight
+    if guided_dims is not None:
+        weight = torch.zeros(a, device=encoded.tokens.device)
+        weight[list(guided_dims)] = guidance_weight
     # The scorer's view of the state does not change across flow steps: project it (and, for our scorer, its
     # attention keys/values) once per chunk; each flow step then only runs the K action queries.
     with torch.inference_mode(False), torch.no_grad():
         context = scorer.project_context(encoded.tokens.clone())
-        precompute = getattr(scorer, "precompute_keys_values", None)
-        keys_values = precompute(context) if precompute is not None else None
+        keys_values = scorer.precompute_keys_values(context)
         mask = encoded.mask.clone()  # cloned here, outside inference mode, so no flow step has to clone it
 
     def guided_velocity(x_t: Tensor, t: Tensor) -> Tensor:
         v = backbone.velocity(encoded, x_t, t)  # (B, H, padded_A), frozen
         if compiled is not None:
-            guided, grad_norms, finite, clipped = compiled(x_t, t, v, k, a, guidance_weight, max_guidance_norm,
-                                                           context, mask, keys_values)
+            guided, grad_norms, finite, clipped = compiled(x_t, t, v, k, a, weight, max_guidance_norm, context, mask,
+                                                           keys_values)
         else:
             guided, grad_norms, finite, clipped = guide_velocity(
                 lambda clean: preference_gradient(scorer, context, mask, clean, keys_values),
-                x_t, t, v, k, a, guidance_weight, max_guidance_norm,
+                x_t, t, v, k, a, weight, max_guidance_norm,
             )
         if stats is not None:
             stats.non_finite_steps += int((~finite).sum())
@@ -168,20 +175,21 @@ def make_guided_denoise_fn(
 def sample_guided_chunk(
     backbone: FlowBackbone,
     encoded: EncodedObservation,
-    scorer: PreferenceScorer,
+    scorer: Scorer,
     guidance_weight: float,
-    num_scored_steps: int,
+    scored_steps: int,
     noise: Tensor | None = None,
     num_steps: int | None = None,
     max_guidance_norm: float | None = None,
     stats: GuidanceStats | None = None,
     compiled: CompiledGuidance | None = None,
+    guided_dims: Sequence[int] | None = None,
 ) -> Tensor:
     """Sample one chunk per observation, (B, H, padded_A), in normalised action coordinates."""
     if noise is None:
         noise = backbone.sample_noise(encoded.batch_size, encoded.tokens.device)
     denoise_fn = make_guided_denoise_fn(
-        backbone, encoded, scorer, guidance_weight, num_scored_steps, max_guidance_norm, stats, compiled
+        backbone, encoded, scorer, guidance_weight, scored_steps, max_guidance_norm, stats, compiled, guided_dims
     )
     with torch.no_grad():
         return euler_integrate(denoise_fn, noise, num_steps or backbone.num_inference_steps)
@@ -190,9 +198,9 @@ def sample_guided_chunk(
 def rerank_chunks(
     backbone: FlowBackbone,
     encoded: EncodedObservation,
-    scorer: PreferenceScorer,
+    scorer: Scorer,
     num_candidates: int,
-    num_scored_steps: int,
+    scored_steps: int,
     noise: Tensor | None = None,
     num_steps: int | None = None,
 ) -> tuple[Tensor, Tensor]:
@@ -210,7 +218,7 @@ def rerank_chunks(
             lambda x_t, t: backbone.velocity(repeated, x_t, t), noise, num_steps or backbone.num_inference_steps
         )
         context = scorer.project_context(repeated.tokens)
-        scores = scorer(context, repeated.mask, candidates[:, :num_scored_steps, : backbone.action_dim])
+        scores = scorer(context, repeated.mask, candidates[:, :scored_steps, : backbone.action_dim])
     scores = scores.view(b, num_candidates)
     best = scores.argmax(dim=1)
     chunks = candidates.view(b, num_candidates, *candidates.shape[1:])[torch.arange(b), best]

@@ -85,7 +85,7 @@ class PreferenceScorer(nn.Module):
     Args:
         conditioning_dim: D of the base's conditioning tokens Z_s.
         action_dim: real action dims A (padded dims are never scored).
-        num_steps: K, the scored prefix of the chunk.
+        scored_steps: K, the scored prefix of the chunk.
         width, num_heads, num_layers: scorer size.
         temporal_self_attention: add self-attention among the K step representations (ablation).
     """
@@ -94,7 +94,7 @@ class PreferenceScorer(nn.Module):
         self,
         conditioning_dim: int,
         action_dim: int,
-        num_steps: int,
+        scored_steps: int,
         width: int = 128,
         num_heads: int = 4,
         num_layers: int = 1,
@@ -104,18 +104,18 @@ class PreferenceScorer(nn.Module):
         super().__init__()
         if width % num_heads:
             raise ValueError(f"scorer width ({width}) must be divisible by scorer heads ({num_heads}).")
-        self.num_steps = num_steps
+        self.scored_steps = scored_steps
         self.action_dim = action_dim
         self.context_proj = nn.Sequential(nn.LayerNorm(conditioning_dim), nn.Linear(conditioning_dim, width))
         self.action_proj = nn.Linear(action_dim, width)
-        self.step_embedding = nn.Parameter(torch.randn(num_steps, width) * 0.02)
+        self.step_embedding = nn.Parameter(torch.randn(scored_steps, width) * 0.02)
         self.blocks = nn.ModuleList(CrossAttentionBlock(width, num_heads, dropout) for _ in range(num_layers))
         self.temporal = TemporalSelfAttention(width, num_heads, dropout) if temporal_self_attention else None
         self.head_norm = nn.LayerNorm(width)
         self.head_hidden = nn.Sequential(nn.Linear(width, width), nn.GELU())
         # h(c_j, j): one linear read-out per step.
-        self.head_weight = nn.Parameter(torch.randn(num_steps, width) * width**-0.5)
-        self.head_bias = nn.Parameter(torch.zeros(num_steps))
+        self.head_weight = nn.Parameter(torch.randn(scored_steps, width) * width**-0.5)
+        self.head_bias = nn.Parameter(torch.zeros(scored_steps))
 
     def project_context(self, tokens: Tensor) -> Tensor:
         """(B, P, D) → (B, P, width). Depends only on the state: compute it once per chunk, not per flow step."""
@@ -135,9 +135,10 @@ class PreferenceScorer(nn.Module):
             actions: (B, K, A) normalised actions, the first K steps of the chunk, real dims only.
             keys_values: optional output of `precompute_keys_values(context)`.
         """
-        if actions.shape[1:] != (self.num_steps, self.action_dim):
+        if actions.shape[1:] != (self.scored_steps, self.action_dim):
             raise ValueError(
-                f"scorer expects actions of shape (B, {self.num_steps}, {self.action_dim}), got {tuple(actions.shape)}."
+                f"scorer expects actions of shape (B, {self.scored_steps}, {self.action_dim}), "
+                f"got {tuple(actions.shape)}."
             )
         h = self.action_proj(actions) + self.step_embedding
         pad = ~context_mask.bool()
@@ -152,22 +153,3 @@ class PreferenceScorer(nn.Module):
                 keys_values: list[tuple[Tensor, Tensor]] | None = None) -> Tensor:
         """F(s, a) = mean_j f_j, shape (B,)."""
         return self.step_scores(context, context_mask, actions, keys_values).mean(-1)
-
-
-def score_and_gradient(
-    scorer: PreferenceScorer, context: Tensor, context_mask: Tensor, actions: Tensor, create_graph: bool,
-    keys_values: list[tuple[Tensor, Tensor]] | None = None,
-) -> tuple[Tensor, Tensor]:
-    """F(s, a) and ∇_a F, the one gradient helper shared by the training penalties and by guidance.
-
-    Because F is a per-sample function, ∇_a of sum_b F_b gives each sample's own gradient.
-
-    Returns:
-        scores (B,), grads (B, K, A). With `create_graph=True` the gradient is differentiable w.r.t. the scorer's
-        parameters (for the gradient-cap and zero-gradient losses).
-    """
-    actions = actions if actions.requires_grad else actions.detach().requires_grad_(True)
-    scores = scorer(context, context_mask, actions) if keys_values is None else \
-        scorer(context, context_mask, actions, keys_values=keys_values)
-    (grads,) = torch.autograd.grad(scores.sum(), actions, create_graph=create_graph)
-    return scores, grads

@@ -70,7 +70,7 @@ if [ ! -f "$venv/.complete" ]; then
     "$py" -m venv "$venv"
     # The machine-wide pip constraint (if any) caps torch for other Pythons; LeRobot pins its own range.
     PIP_CONSTRAINT="" "$venv/bin/pip" install -q --upgrade pip >&2
-    PIP_CONSTRAINT="" "$venv/bin/pip" install -q -e "$here[test]" >&2
+    PIP_CONSTRAINT="" "$venv/bin/pip" install -q -e "$here[sim,bench,test]" >&2
     touch "$venv/.complete"
 else
     # Re-link this checkout (a fresh clone lives in another folder) without touching dependencies.

@@ -81,6 +81,7 @@ def test_an_interrupted_stage_leaves_no_result_that_looks_complete(tmp_path):
 
 def test_seed_flag_sets_the_training_seed_and_its_own_workdir(tmp_path, monkeypatch, capsys):
     from lerobot_prefflow.experiments import bench
+    from lerobot_prefflow.scripts import prefflow_bench
 
     monkeypatch.chdir(tmp_path)
     seen = {}
@@ -90,24 +91,24 @@ def test_seed_flag_sets_the_training_seed_and_its_own_workdir(tmp_path, monkeypa
         return {}
 
     monkeypatch.setattr(bench, "run_task", fake_run_task)
-    assert bench.main(["--preset=quick", "--seed=3", "--stage=demos"]) == 0
+    assert prefflow_bench.main(["--preset=quick", "--seed=3", "--stage=demos"]) == 0
     assert seen == {"seeds": (3,), "workdir": (tmp_path / "outputs" / "bench" / "quick_seed3").resolve(),
                     "until": "demos"}
     with pytest.raises(SystemExit) as exc:
-        bench.main(["--preset=quick", "--seed=-1"])
+        prefflow_bench.main(["--preset=quick", "--seed=-1"])
     assert exc.value.code == 2
     assert "--seed -1" in capsys.readouterr().err
 
 
 def test_jobs_build_tasks_in_worker_processes_then_read_them_from_the_cache(tmp_path):
-    from lerobot_prefflow.experiments import bench
+    from lerobot_prefflow.scripts import prefflow_bench
 
     args = ["--preset=quick", "--tasks=usb,sata", "--jobs=2", "--stage=demos", f"--workdir={tmp_path}"]
-    assert bench.main(args) == 0
+    assert prefflow_bench.main(args) == 0
     for task in ("usb", "sata"):
         record = json.loads((tmp_path / task / "demos" / "stage.json").read_text())
         assert record["info"]["episodes"] == 4
-    assert bench.main(args) == 0  # the second run builds nothing
+    assert prefflow_bench.main(args) == 0  # the second run builds nothing
     runs = [json.loads(line) for line in (tmp_path / "invocations.jsonl").read_text().splitlines()]
     assert [(r["jobs"], r["stages_built"]) for r in runs] == [(2, 2), (2, 0)]
     assert all(r["wall_seconds"] > 0 for r in runs)
@@ -122,32 +123,33 @@ def test_a_worker_records_video_with_forked_encoders_and_shares_the_cores_among_
 
     import torch
 
-    from lerobot_prefflow.experiments import bench
+    from lerobot_prefflow.experiments import parallel
+    from lerobot_prefflow.experiments.presets import PRESETS
 
     seen = {}
 
     def fake_run_task(b, task, until, measure_latency_now=True):
-        seen.update(start=multiprocessing.get_start_method(), running=bench._running_tasks.value,
+        seen.update(start=multiprocessing.get_start_method(), running=parallel._running_tasks.value,
                     latency=measure_latency_now, task=task, threads=b.before_stage())
         return {}
 
-    monkeypatch.setattr(bench, "run_task", fake_run_task)
-    monkeypatch.setattr(bench, "usable_cores", lambda: 4)
+    monkeypatch.setattr(parallel, "run_task", fake_run_task)
+    monkeypatch.setattr(parallel, "usable_cores", lambda: 4)
     monkeypatch.setattr(multiprocessing, "set_start_method", lambda method, force=False: seen.update(set=method))
     monkeypatch.setattr(multiprocessing, "get_start_method", lambda: seen.get("set"))
     before, handler = torch.get_num_threads(), signal.getsignal(signal.SIGTERM)
     monkeypatch.setenv("OMP_NUM_THREADS", "")
     running = multiprocessing.get_context("spawn").Value("i", 1)  # another task is being built
     try:
-        bench._init_worker(running)
-        bench._build_task_in_worker(bench.PRESETS["quick"], tmp_path, (), "usb", "demos")
-        assert signal.getsignal(signal.SIGTERM) is bench._exit_on_signal
+        parallel.init_worker(running)
+        parallel.build_task_in_worker(PRESETS["quick"], tmp_path, (), "usb", "demos")
+        assert signal.getsignal(signal.SIGTERM) is parallel.exit_on_signal
         assert running.value == 1  # this task counted itself in and out
         assert os.environ["OMP_NUM_THREADS"] == "2" and torch.get_num_threads() == 2
         running.value = 0  # the last task left running gets every core at its next stage
-        assert bench.share_the_cores() == 4 and os.environ["OMP_NUM_THREADS"] == "4"
+        assert parallel.share_the_cores() == 4 and os.environ["OMP_NUM_THREADS"] == "4"
     finally:
-        bench._init_worker(None)
+        parallel.init_worker(None)
         torch.set_num_threads(before)
         signal.signal(signal.SIGTERM, handler)
     assert seen == {"set": "fork", "start": "fork", "running": 2, "latency": False, "task": "usb", "threads": 2}
@@ -161,7 +163,7 @@ def test_a_stopped_parallel_run_records_its_wall_time_and_stops_its_workers(tmp_
     import sys
     import time
 
-    cmd = [sys.executable, "-m", "lerobot_prefflow.experiments.bench", "--preset=quick", "--tasks=usb,sata",
+    cmd = [sys.executable, "-m", "lerobot_prefflow.scripts.prefflow_bench", "--preset=quick", "--tasks=usb,sata",
            "--jobs=2", "--stage=base", f"--workdir={tmp_path}"]
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                             env=dict(os.environ, HF_HUB_OFFLINE="1"))

@@ -6,27 +6,32 @@ import pytest
 import torch
 from torch import nn
 
-from lerobot_prefflow.backbone import PI05Backbone
+from lerobot_prefflow.backbones.pi05 import PI05Backbone
 from lerobot_prefflow.guidance import GuidanceStats, make_guided_denoise_fn, preference_gradient, sample_guided_chunk
 
 
 class TargetScorer(nn.Module):
-    """F(s, a) = −‖a − target‖² / K: its optimum is known, so guidance must pull â0 towards `target`."""
+    """F(s, a) = −‖a − target‖² / K: its optimum is known, so guidance must pull â0 towards `target`.
+    (A `lerobot_prefflow.scoring.Scorer`.)"""
 
     def __init__(self, target: torch.Tensor, scale: float = 1.0):
         super().__init__()
         self.target = target
         self.scale = scale
+        self.scored_steps, self.action_dim = target.shape[1:]
 
     def project_context(self, tokens):
         return tokens
 
-    def forward(self, context, mask, actions):
+    def precompute_keys_values(self, context):
+        return None
+
+    def forward(self, context, mask, actions, keys_values=None):
         return -self.scale * (actions - self.target).square().sum((1, 2)) / actions.shape[1]
 
 
 class NaNScorer(TargetScorer):
-    def forward(self, context, mask, actions):
+    def forward(self, context, mask, actions, keys_values=None):
         out = super().forward(context, mask, actions)
         return out * torch.tensor([float("nan")] + [1.0] * (out.shape[0] - 1))
 
@@ -188,3 +193,42 @@ def test_compiled_guidance_step_matches_eager_with_a_cap_and_a_new_weight_withou
             torch.testing.assert_close(g, w, rtol=1e-4, atol=1e-6)
     assert bool(got[3].all())  # the cap clipped every sample
     assert counters["stats"]["unique_graphs"] == graphs
+
+
+def test_guided_dims_leave_the_other_dims_to_the_base(policy, batch):
+    backbone = PI05Backbone(policy.base)
+    encoded = backbone.encode(batch)
+    x_t, t = torch.randn(4, 50, 32), torch.full((4,), 0.6)
+    base_v = backbone.velocity(encoded, x_t, t)
+    scorer = TargetScorer(torch.ones(1, 10, 4))
+    all_dims = make_guided_denoise_fn(backbone, encoded, scorer, 1.0, 10)(x_t, t)
+    some = make_guided_denoise_fn(backbone, encoded, scorer, 1.0, 10, guided_dims=[0, 3])(x_t, t)
+    assert torch.equal(some[:, :, [1, 2]], base_v[:, :, [1, 2]])
+    assert torch.allclose(some[:, :, [0, 3]], all_dims[:, :, [0, 3]], atol=1e-6)
+
+
+def test_guided_dims_are_checked_against_the_config_and_the_base(base_dir):
+    from lerobot_prefflow.policies.prefflow.configuration_prefflow import PrefflowConfig
+
+    from .conftest import make_policy
+
+    for bad in ([], [1, 1], [-1]):
+        with pytest.raises(ValueError, match="guided_dims"):
+            PrefflowConfig(base_path=str(base_dir), device="cpu", guided_dims=bad)
+    with pytest.raises(ValueError, match=r"actions have 4 dims \(0 … 3\)"):
+        make_policy(base_dir, guided_dims=[0, 4])
+
+
+def test_guidance_stats_of_every_chunk_are_recorded_on_request(policy, batch):
+    assert policy.predict_action_chunk(batch) is not None and policy._guidance_log is None  # off by default
+    log = policy.record_guidance_stats()
+    policy.predict_action_chunk(batch)
+    policy.predict_action_chunk(batch)
+    policy.config.inference_mode = "base"
+    try:
+        policy.predict_action_chunk(batch)  # unguided: nothing to record
+    finally:
+        policy.config.inference_mode = "guided"
+    assert len(log) == 2
+    assert all(len(s.grad_norms) == policy.backbone.num_inference_steps and s.grad_norms[0].shape == (4,)
+               for s in log)

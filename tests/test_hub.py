@@ -23,7 +23,11 @@ from huggingface_hub.utils import filter_repo_objects
 from safetensors import safe_open
 from safetensors.torch import load_file, save_file
 
-from lerobot_prefflow import hub
+from lerobot_prefflow import load_scorer
+from lerobot_prefflow.hub.card import render_model_card
+from lerobot_prefflow.hub.upload import PushError
+from lerobot_prefflow.policies.prefflow.publishing import publish_checkpoint, stage_checkpoint
+from lerobot_prefflow.scripts import prefflow_push
 from lerobot_prefflow.base import BaseResolutionError, fingerprint_weights
 
 PAIRS_REPO = "local/prefflow_pairs_synthetic"
@@ -171,7 +175,7 @@ def test_card_rendering_with_real_values(base_dir):
                "dataset_repo_id": "alice/pairs", "split": "2 held-out episodes (eval_split=0.1)"}
     results = {"description": "Simulated insertion, 50 episodes per task.", "rows": [
         {"method": "base", "usb": 0.62}, {"method": "prefflow λ=2.5", "usb": 0.9}]}
-    card = hub.render_model_card(config, repo_id="alice/scorer", dataset_repo_id="alice/pairs", metrics=metrics,
+    card = render_model_card(config, repo_id="alice/scorer", dataset_repo_id="alice/pairs", metrics=metrics,
                                  results=results, scorer_file=base_dir / "model.safetensors", base_type="pi05")
     text = str(card)
     assert card.data.base_model == "lerobot/pi05_base"
@@ -190,9 +194,9 @@ def test_card_rendering_with_real_values(base_dir):
     assert "@article{tang2026preferenceflow" in text
     assert "--policy.guidance_weight=2.5" in text
 
-    flat = hub.render_model_card(config, results={"success_rate": 0.905})
+    flat = render_model_card(config, results={"success_rate": 0.905})
     assert "| success_rate | 0.905 |" in str(flat) and "Not computed for this upload." in str(flat)
-    local = hub.render_model_card(PrefflowConfig(base_path="/data/base", base_fingerprint="sha256:c", device="cpu"),
+    local = render_model_card(PrefflowConfig(base_path="/data/base", base_fingerprint="sha256:c", device="cpu"),
                                   dataset_repo_id="local/pairs")
     assert local.data.base_model is None and local.data.datasets is None
     assert "you must provide it" in str(local)
@@ -209,7 +213,7 @@ def test_validation_metrics_match_training_objective(trained, pairs_dir):
     policy = PrefflowPolicy.from_pretrained(ckpt)
     pre, _ = make_pre_post_processors(policy.config, pretrained_path=str(ckpt))
     dataset = LeRobotDataset(PAIRS_REPO, root=pairs_dir, return_uint8=True)
-    metrics = hub.validation_metrics(policy, pre, dataset, max_frames=None, batch_size=32)
+    metrics = policy.validation_metrics(pre, dataset, max_frames=None, batch_size=32)
     assert (metrics["n_pairs"], metrics["n_anchors"], metrics["n_frames"]) == (16, 16, 32)
 
     batch = pre(next(iter(torch.utils.data.DataLoader(dataset, batch_size=32))))
@@ -218,7 +222,7 @@ def test_validation_metrics_match_training_objective(trained, pairs_dir):
     assert metrics["score_margin"] == pytest.approx(logs["score_margin"], abs=1e-5)
     assert metrics["grad_norm_pairs"] == pytest.approx(logs["grad_norm_pairs"], rel=1e-4)
     assert 0 < metrics["grad_norm_anchors"] and 0 < metrics["grad_norm_anchors_noisy"]
-    sub = hub.validation_metrics(policy, pre, dataset, max_frames=8)
+    sub = policy.validation_metrics(pre, dataset, max_frames=8)
     assert sub["n_frames"] == 8 and sub["n_pairs"] + sub["n_anchors"] == 8
 
 
@@ -257,7 +261,7 @@ def test_round_trip_through_hub_cache_with_revisions(trained, base_dir, other_ba
     base_commit = "1" * 40
     write_hub_cache(offline_cache, "alice/base", folder_files(base_dir), base_commit, ("main",))
     staged = tmp_path / "staged"
-    hub.stage_checkpoint(out, staged, repo_id="alice/scorer", base_path="alice/base", compute_metrics=False)
+    stage_checkpoint(out, staged, repo_id="alice/scorer", base_path="alice/base", compute_metrics=False)
     main_files = folder_files(staged)
     pushed_config = json.loads(main_files["config.json"])
     assert pushed_config["base_path"] == "alice/base" and pushed_config["base_revision"] == base_commit  # pinned
@@ -293,17 +297,17 @@ def test_round_trip_through_hub_cache_with_revisions(trained, base_dir, other_ba
 
     # load_scorer honours revision for the scorer and for the base, and a local base override.
     with no_pickle():
-        loaded, _, _ = hub.load_scorer("alice/scorer", revision="v2", base_revision=base_commit)
+        loaded, _, _ = load_scorer("alice/scorer", revision="v2", base_revision=base_commit)
     assert torch.equal(next(iter(loaded.scorer.state_dict().values())), next(iter(v2_policy.scorer.state_dict().values())))
-    local, _, _ = hub.load_scorer("alice/scorer", base_path=str(base_dir))
+    local, _, _ = load_scorer("alice/scorer", base_path=str(base_dir))
     assert Path(local.config.base_path) == base_dir
     with pytest.raises(BaseResolutionError, match="trained on a base with weights|fingerprint mismatch") as err:
-        hub.load_scorer("alice/scorer", base_path=str(other_base_dir))
+        load_scorer("alice/scorer", base_path=str(other_base_dir))
     assert "The scorer `alice/scorer` needs the base `alice/base`" in str(err.value) and pushed_config["base_fingerprint"] in str(err.value)
     with pytest.raises(BaseResolutionError, match="not in the local Hub cache|Could not resolve base"):
-        hub.load_scorer("alice/scorer", base_revision="2" * 40)
+        load_scorer("alice/scorer", base_revision="2" * 40)
     with pytest.raises(FileNotFoundError, match="hf download alice/scorer --revision v3"):
-        hub.load_scorer("alice/scorer", revision="v3")
+        load_scorer("alice/scorer", revision="v3")
 
 
 def test_unresolvable_recorded_base_says_what_it_needs(trained, offline_cache, pairs_dir):
@@ -338,7 +342,7 @@ def test_prefflow_push_publishes_checkpoint(trained, monkeypatch, tmp_path, caps
     monkeypatch.setenv("HF_TOKEN", "hf_test_token")
     results = tmp_path / "bench.json"
     results.write_text(json.dumps({"description": "sim bench", "rows": [{"method": "prefflow", "success": 0.75}]}))
-    hub.main([str(out / "checkpoints" / "last"), "--repo_id=alice/scorer2", f"--results={results}",
+    prefflow_push.main([str(out / "checkpoints" / "last"), "--repo_id=alice/scorer2", f"--results={results}",
               "--max_frames=8", "--branch=v1"])
     assert len(recorder.commits) == 1
     commit = recorder.commits[0]
@@ -353,17 +357,17 @@ def test_prefflow_push_publishes_checkpoint(trained, monkeypatch, tmp_path, caps
 def test_push_errors(trained, base_dir, monkeypatch, tmp_path, capsys):
     _, out = trained
     recorder = HubRecorder().install(monkeypatch)
-    with pytest.raises(hub.PushError, match="--repo_id=<user>/<scorer>"):
-        hub.publish_checkpoint(out, None)
+    with pytest.raises(PushError, match="--repo_id=<user>/<scorer>"):
+        publish_checkpoint(out, None)
     with pytest.raises(SystemExit):
-        hub.main([str(out), "--no_metrics"])
+        prefflow_push.main([str(out), "--no_metrics"])
     assert "No Hub repo id" in capsys.readouterr().err
     monkeypatch.delenv("HF_TOKEN", raising=False)
     monkeypatch.setattr(constants, "HF_TOKEN_PATH", str(tmp_path / "no_token"))
     monkeypatch.setattr(constants, "HF_STORED_TOKENS_PATH", str(tmp_path / "no_tokens"))
-    with pytest.raises(hub.PushError, match="hf auth login"):
-        hub.publish_checkpoint(out, "alice/scorer", compute_metrics=False)
+    with pytest.raises(PushError, match="hf auth login"):
+        publish_checkpoint(out, "alice/scorer", compute_metrics=False)
     monkeypatch.setenv("HF_TOKEN", "hf_test_token")
-    with pytest.raises(hub.PushError, match="not a prefflow scorer|outside the scorer"):
-        hub.publish_checkpoint(base_dir, "alice/base_as_scorer", compute_metrics=False)
+    with pytest.raises(PushError, match="not a prefflow scorer|outside the scorer"):
+        publish_checkpoint(base_dir, "alice/base_as_scorer", compute_metrics=False)
     assert recorder.commits == []  # nothing was sent for any bad input

@@ -18,7 +18,9 @@ import pandas as pd
 import pytest
 import torch
 
-from lerobot_prefflow.data import convert
+from lerobot_prefflow.data.convert import run
+from lerobot_prefflow.data.work import KILL_AFTER_ENV
+from lerobot_prefflow.scripts import prefflow_pairs
 from lerobot_prefflow.data.schema import HUMAN_CHUNK, ROBOT_CHUNK, ROLE, SEED, SOURCE_EPISODE, SOURCE_FRAME
 from lerobot_prefflow.data.testing import write_demo_dataset, write_takeover_dataset
 from lerobot_prefflow.data.windows import pair_seed
@@ -37,7 +39,7 @@ EXPECTED_ANCHORS = [(0, 0), (0, 1), (0, 2)]
 
 def env():
     e = dict(os.environ, HF_HUB_OFFLINE="1", PYTHONUNBUFFERED="1")
-    e.pop(convert.KILL_AFTER_ENV, None)
+    e.pop(KILL_AFTER_ENV, None)
     return e
 
 
@@ -92,7 +94,7 @@ def tree_digest(root: Path) -> str:
 def first(data):
     """One in-process conversion; the reference output for every identity check."""
     before = (tree_digest(data / "dagger"), tree_digest(data / "demos"))
-    result = convert.run(convert.parse_args(args(data, data / "out1")))
+    result = run(prefflow_pairs.parse_args(args(data, data / "out1")))
     assert (tree_digest(data / "dagger"), tree_digest(data / "demos")) == before  # inputs never modified
     return data / "out1", result
 
@@ -195,7 +197,7 @@ def test_rerun_is_bit_identical_and_push_uploads_the_folder(data, first, monkeyp
     import huggingface_hub
 
     monkeypatch.setattr(huggingface_hub, "HfApi", RecorderApi)
-    res = convert.run(convert.parse_args(args(data, data / "out_rerun", "--output.push_to_hub=true")))
+    res = run(prefflow_pairs.parse_args(args(data, data / "out_rerun", "--output.push_to_hub=true")))
     assert_same_pairs(first[0], data / "out_rerun")
     assert [c[0] for c in calls] == ["create_repo", "upload_folder", "create_tag"]
     assert calls[0][1]["repo_type"] == "dataset" and calls[0][1]["repo_id"] == "local/pairs_test"
@@ -207,7 +209,7 @@ def test_rerun_is_bit_identical_and_push_uploads_the_folder(data, first, monkeyp
 def test_two_processes_match_one(data, first):
     out = data / "out_2proc"
     cmd = [str(BIN / "accelerate"), "launch", "--cpu", "--num_processes", "2", "--num_machines", "1",
-           "--mixed_precision", "no", "--dynamo_backend", "no", "-m", "lerobot_prefflow.data.convert",
+           "--mixed_precision", "no", "--dynamo_backend", "no", "-m", "lerobot_prefflow.scripts.prefflow_pairs",
            *args(data, out)]
     proc = subprocess.run(cmd, env=env(), capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr[-3000:]
@@ -218,8 +220,8 @@ def test_two_processes_match_one(data, first):
 def test_resume_after_kill_gives_exactly_the_uninterrupted_pairs(data, first):
     out = data / "out_killed"
     work = out.parent / f".{out.name}.prefflow-work"
-    cmd = [str(BIN / "python"), "-m", "lerobot_prefflow.data.convert", *args(data, out)]
-    proc = subprocess.run(cmd, env={**env(), convert.KILL_AFTER_ENV: "1"}, capture_output=True, text=True,
+    cmd = [str(BIN / "python"), "-m", "lerobot_prefflow.scripts.prefflow_pairs", *args(data, out)]
+    proc = subprocess.run(cmd, env={**env(), KILL_AFTER_ENV: "1"}, capture_output=True, text=True,
                           timeout=300)
     assert proc.returncode == -9  # SIGKILL after the first finished episode
     assert not out.exists()  # nothing that looks like a dataset
@@ -255,7 +257,7 @@ def test_lerobot_train_trains_on_the_output(data, first, tmp_path):
 def test_hil_serl_dataset(data, tmp_path):
     write_takeover_dataset(tmp_path / "hil", [[F] * 2 + [T] * 11, [T] * 4], layout="hil_serl",
                            repo_id="local/hil_serl", use_videos=False)
-    res = convert.run(convert.parse_args([
+    res = run(prefflow_pairs.parse_args([
         "--takeovers.repo_id=local/hil_serl", f"--takeovers.root={tmp_path / 'hil'}", f"--policy.path={data / 'base'}",
         "--policy.device=cpu", "--output.repo_id=local/pairs_hil", f"--output.root={tmp_path / 'out'}",
         "--progress=false"]))
@@ -273,7 +275,7 @@ def run_cli(argv) -> tuple[int, str]:
 
     err = io.StringIO()
     with contextlib.redirect_stderr(err):
-        code = convert.main(argv)
+        code = prefflow_pairs.main(argv)
     return code, err.getvalue()
 
 
@@ -291,7 +293,7 @@ def test_no_intervention_key_lists_the_columns(data, tmp_path):
 
 
 def test_no_complete_window_prints_histogram_and_k(data, tmp_path):
-    code, err = run_cli(args(data, tmp_path / "o", "--k=14"))
+    code, err = run_cli(args(data, tmp_path / "o", "--scored_steps=14"))
     assert code == 2 and "K=14" in err and "len" in err and "(<K: no window)" in err
     assert not (tmp_path / "o").exists() and not (tmp_path / ".o.prefflow-work").exists()
 
@@ -325,8 +327,8 @@ def test_unreadable_frame_names_episode_and_frame(data, tmp_path):
 
 def test_help_lists_the_flags(capsys):
     with pytest.raises(SystemExit):
-        convert.parse_args(["--help"])
+        prefflow_pairs.parse_args(["--help"])
     text = capsys.readouterr().out
     for flag in ("--takeovers.repo_id", "--takeovers.intervention_key", "--demos.stride", "--policy.path",
-                 "--output.push_to_hub", "--resume", "--overwrite", "--k"):
+                 "--output.push_to_hub", "--resume", "--overwrite", "--scored_steps"):
         assert flag in text

@@ -20,34 +20,34 @@ T, F = True, False
 def test_segments_mixed_episode_back_to_back_and_touching_the_end():
     flags = [F] * 3 + [T] * 12 + [F] + [T] * 11  # two segments one frame apart; the second ends the episode
     assert takeover_segments(flags) == [Segment(3, 15), Segment(16, 27)]
-    assert episode_windows(flags, k=10) == [3, 4, 5, 16, 17]
+    assert episode_windows(flags, scored_steps=10) == [3, 4, 5, 16, 17]
 
 
 def test_corrections_only_episode_is_one_segment():
     assert takeover_segments([T] * 13) == [Segment(0, 13)]
-    assert episode_windows([T] * 13, k=10) == [0, 1, 2, 3]
-    assert episode_windows([T] * 10, k=10) == [0]  # exactly K: one window
+    assert episode_windows([T] * 13, scored_steps=10) == [0, 1, 2, 3]
+    assert episode_windows([T] * 10, scored_steps=10) == [0]  # exactly K: one window
 
 
 def test_segment_shorter_than_k_has_no_window():
-    assert episode_windows([F] * 4 + [T] * 9 + [F] * 3, k=10) == []
-    assert episode_windows([F] * 6, k=10) == []
+    assert episode_windows([F] * 4 + [T] * 9 + [F] * 3, scored_steps=10) == []
+    assert episode_windows([F] * 6, scored_steps=10) == []
     assert takeover_segments([]) == []
 
 
 def test_windows_never_cross_segments():
     flags = [T] * 6 + [F] + [T] * 6  # 12 takeover frames in total, but no 10 consecutive ones
-    assert episode_windows(flags, k=10) == []
-    assert episode_windows(flags, k=3) == [0, 1, 2, 3, 7, 8, 9, 10]
+    assert episode_windows(flags, scored_steps=10) == []
+    assert episode_windows(flags, scored_steps=3) == [0, 1, 2, 3, 7, 8, 9, 10]
 
 
 def test_stride():
-    assert segment_windows(Segment(2, 20), k=10, stride=4) == [2, 6, 10]
-    assert anchor_starts(12, k=10) == [0, 1, 2]
-    assert anchor_starts(9, k=10) == []
-    assert anchor_starts(30, k=10, stride=10) == [0, 10, 20]
+    assert segment_windows(Segment(2, 20), scored_steps=10, stride=4) == [2, 6, 10]
+    assert anchor_starts(12, scored_steps=10) == [0, 1, 2]
+    assert anchor_starts(9, scored_steps=10) == []
+    assert anchor_starts(30, scored_steps=10, stride=10) == [0, 10, 20]
     with pytest.raises(ValueError):
-        segment_windows(Segment(0, 5), k=0)
+        segment_windows(Segment(0, 5), scored_steps=0)
 
 
 def test_hil_serl_float_flags_and_column_shapes():
@@ -66,7 +66,7 @@ def test_pair_seed_depends_only_on_seed_episode_frame():
 
 
 def test_histogram_marks_k():
-    text = format_histogram([1, 5, 9, 10, 12, 40], k=10)
+    text = format_histogram([1, 5, 9, 10, 12, 40], scored_steps=10)
     assert "(<K: no window)" in text and "(≥K: has windows)" in text
     lines = text.splitlines()
     assert sum(int(line.split()[-1]) for line in lines) == 6

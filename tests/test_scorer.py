@@ -2,12 +2,13 @@
 
 import torch
 
-from lerobot_prefflow.scorer import PreferenceScorer, score_and_gradient
+from lerobot_prefflow.scorer import PreferenceScorer
+from lerobot_prefflow.scoring import score_and_gradient
 
 
 def make(temporal: bool = False) -> PreferenceScorer:
     torch.manual_seed(0)
-    return PreferenceScorer(conditioning_dim=16, action_dim=4, num_steps=10, width=32, num_heads=4,
+    return PreferenceScorer(conditioning_dim=16, action_dim=4, scored_steps=10, width=32, num_heads=4,
                             temporal_self_attention=temporal).eval()
 
 

@@ -15,7 +15,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from lerobot_prefflow.sim import cli, seeds
+from lerobot_prefflow.scripts import prefflow_sim as cli
+from lerobot_prefflow.sim import seeds
 from lerobot_prefflow.sim.recording import (
     INTERVENTION_KEY,
     dataset_features,

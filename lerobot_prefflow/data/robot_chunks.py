@@ -24,7 +24,14 @@ from torch.utils.data import default_collate
 from lerobot.configs import FeatureType
 from lerobot.utils.constants import ACTION, OBS_STATE
 
-from ..base import BASE_WEIGHTS, ResolvedBase, fingerprint_weights, load_frozen_base, resolve_base
+from ..base import (
+    BASE_WEIGHTS,
+    ResolvedBase,
+    fingerprint_weights,
+    load_base_processors,
+    load_frozen_base,
+    resolve_base,
+)
 
 
 class IncompatibleBaseError(ValueError):
@@ -94,8 +101,6 @@ class RobotChunkSampler:
     """The frozen base with its own processors; `sample(items, seeds, k)` → (B, K, A) float32 action units."""
 
     def __init__(self, path: str, revision: str | None = None, device: str | None = None):
-        from ..policies.prefflow.processor_prefflow import load_base_processors
-
         self.resolved = resolve_base(path, revision)
         self.policy = load_frozen_base(self.resolved, device=device)
         self.config = self.policy.config
@@ -124,7 +129,7 @@ class RobotChunkSampler:
     @torch.no_grad()
     def sample(self, items: Sequence[dict], seeds: Sequence[int], k: int, camera_keys: Sequence[str]) -> np.ndarray:
         if k > self.chunk_size:
-            raise ValueError(f"K={k} exceeds the base's chunk_size={self.chunk_size}; use `--k` ≤ {self.chunk_size}.")
+            raise ValueError(f"K={k} exceeds the base's chunk_size={self.chunk_size}; use `--scored_steps` ≤ {self.chunk_size}.")
         batch = self.preprocessor(self.present(items, camera_keys))
         noise = seeded_noise(seeds, self.chunk_size, self.max_action_dim).to(self.device)
         actions = self.policy.predict_action_chunk(batch, noise=noise)[:, :k]

@@ -41,9 +41,9 @@ CHUNK_KEYS = (HUMAN_CHUNK, ROBOT_CHUNK)
 REQUIRED_KEYS = (HUMAN_CHUNK, ROBOT_CHUNK, ROLE)
 
 
-def pair_features(num_steps: int, action_dim: int) -> dict[str, dict]:
+def pair_features(scored_steps: int, action_dim: int) -> dict[str, dict]:
     """LeRobotDataset feature specs of the prefflow columns (the observation features come from the source)."""
-    chunk = {"dtype": "float32", "shape": (num_steps, action_dim), "names": None}
+    chunk = {"dtype": "float32", "shape": (scored_steps, action_dim), "names": None}
     scalar_int = {"dtype": "int64", "shape": (1,), "names": None}
     return {
         HUMAN_CHUNK: dict(chunk),
@@ -55,7 +55,7 @@ def pair_features(num_steps: int, action_dim: int) -> dict[str, dict]:
     }
 
 
-def check_pairs_features(features: dict, num_steps: int, action_dim: int) -> None:
+def check_pairs_features(features: dict, scored_steps: int, action_dim: int) -> None:
     """Raise a ValueError naming what is missing or mis-shaped, and how to make a valid pairs dataset."""
     missing = [k for k in REQUIRED_KEYS if k not in features]
     if missing:
@@ -66,9 +66,9 @@ def check_pairs_features(features: dict, num_steps: int, action_dim: int) -> Non
         )
     for key in CHUNK_KEYS:
         shape = tuple(getattr(features[key], "shape", None) or features[key]["shape"])
-        if shape[0] < num_steps or shape[1] != action_dim:
+        if shape[0] < scored_steps or shape[1] != action_dim:
             raise ValueError(
-                f"`{key}` has shape {shape} but the scorer needs (≥{num_steps}, {action_dim}) = (K, base action dim). "
-                "Re-run prefflow-pairs with the same base and `--k` ≥ `--policy.scored_steps`, or lower "
+                f"`{key}` has shape {shape} but the scorer needs (≥{scored_steps}, {action_dim}) = (K, base action dim). "
+                "Re-run prefflow-pairs with the same base and `--scored_steps` ≥ `--policy.scored_steps`, or lower "
                 "`--policy.scored_steps`."
             )

@@ -20,6 +20,8 @@ from pathlib import Path
 
 import numpy as np
 
+from ..atomic import write_text
+
 QUANTILES = {"q01": 0.01, "q10": 0.10, "q50": 0.50, "q90": 0.90, "q99": 0.99}
 
 
@@ -64,9 +66,7 @@ def write_global_quantiles(root: str | Path, keys: list[str] | None = None) -> l
     quantiles = global_quantiles(root, keys)
     for key, values in quantiles.items():
         stats.setdefault(key, {}).update(values)
-    tmp = stats_path.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(stats, indent=4))
-    tmp.replace(stats_path)  # atomic: a crash never leaves a half-written stats.json
+    write_text(stats_path, json.dumps(stats, indent=4))  # a crash never leaves a half-written stats.json
     return sorted(quantiles)
 
 

@@ -16,7 +16,7 @@ def write_synthetic_pairs_dataset(
     image_size: int = 64,
     state_dim: int = 10,
     action_dim: int = 4,
-    num_steps: int = 10,
+    scored_steps: int = 10,
     episodes: int = 4,
     frames_per_episode: int = 8,
     fps: int = 30,
@@ -38,12 +38,12 @@ def write_synthetic_pairs_dataset(
     }
     features["observation.state"] = {"dtype": "float32", "shape": (state_dim,), "names": None}
     features["action"] = {"dtype": "float32", "shape": (action_dim,), "names": None}
-    features.update(pair_features(num_steps, action_dim))
+    features.update(pair_features(scored_steps, action_dim))
     dataset = LeRobotDataset.create(repo_id, fps, features, root=root, use_videos=use_videos)
     for episode in range(episodes):
         is_pair = episode % 2 == 0
         for frame in range(frames_per_episode):
-            robot = rng.uniform(-0.5, 0.5, (num_steps, action_dim)).astype(np.float32)
+            robot = rng.uniform(-0.5, 0.5, (scored_steps, action_dim)).astype(np.float32)
             human = (robot + 0.5).astype(np.float32) if is_pair else rng.uniform(-1, 1, robot.shape).astype(np.float32)
             row = {key: rng.integers(0, 256, (image_size, image_size, 3), dtype=np.uint8) for key in camera_keys}
             row.update({

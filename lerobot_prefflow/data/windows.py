@@ -49,30 +49,30 @@ def takeover_segments(flags: Sequence | np.ndarray) -> list[Segment]:
     return [Segment(int(s), int(e)) for s, e in zip(starts, ends, strict=True)]
 
 
-def segment_windows(segment: Segment, k: int, stride: int = 1) -> list[int]:
+def segment_windows(segment: Segment, scored_steps: int, stride: int = 1) -> list[int]:
     """First frames of every complete K-frame window inside `segment`."""
-    if k <= 0 or stride <= 0:
-        raise ValueError(f"K and stride must be > 0, got K={k}, stride={stride}")
-    return list(range(segment.start, segment.end - k + 1, stride))
+    if scored_steps <= 0 or stride <= 0:
+        raise ValueError(f"K and stride must be > 0, got K={scored_steps}, stride={stride}")
+    return list(range(segment.start, segment.end - scored_steps + 1, stride))
 
 
-def episode_windows(flags: Sequence | np.ndarray, k: int, stride: int = 1) -> list[int]:
+def episode_windows(flags: Sequence | np.ndarray, scored_steps: int, stride: int = 1) -> list[int]:
     """First frames of all windows of one episode, in frame order."""
-    return [w for seg in takeover_segments(flags) for w in segment_windows(seg, k, stride)]
+    return [w for seg in takeover_segments(flags) for w in segment_windows(seg, scored_steps, stride)]
 
 
-def anchor_starts(length: int, k: int, stride: int = 1) -> list[int]:
+def anchor_starts(length: int, scored_steps: int, stride: int = 1) -> list[int]:
     """Frames of a demo episode of `length` frames that have a complete K-step action chunk."""
-    if k <= 0 or stride <= 0:
-        raise ValueError(f"K and stride must be > 0, got K={k}, stride={stride}")
-    return list(range(0, length - k + 1, stride))
+    if scored_steps <= 0 or stride <= 0:
+        raise ValueError(f"K and stride must be > 0, got K={scored_steps}, stride={stride}")
+    return list(range(0, length - scored_steps + 1, stride))
 
 
-def chunk_at(actions: np.ndarray, start: int, k: int) -> np.ndarray:
+def chunk_at(actions: np.ndarray, start: int, scored_steps: int) -> np.ndarray:
     """The K recorded actions from `start` (float32 (K, A)); the caller guarantees the window is complete."""
-    chunk = np.asarray(actions[start:start + k], dtype=np.float32)
-    if chunk.shape[0] != k:
-        raise ValueError(f"window at frame {start} has only {chunk.shape[0]} of K={k} actions")
+    chunk = np.asarray(actions[start:start + scored_steps], dtype=np.float32)
+    if chunk.shape[0] != scored_steps:
+        raise ValueError(f"window at frame {start} has only {chunk.shape[0]} of K={scored_steps} actions")
     return chunk
 
 
@@ -83,7 +83,7 @@ def pair_seed(base_seed: int, episode: int, frame: int) -> int:
     return ((int(state[0]) << 32) | int(state[1])) & ((1 << 52) - 1)
 
 
-def length_histogram(lengths: Iterable[int], k: int) -> list[tuple[str, int]]:
+def length_histogram(lengths: Iterable[int], scored_steps: int) -> list[tuple[str, int]]:
     """Segment-length histogram with bins that make K visible: 1, 2-3, 4-7, ... and the K boundary split."""
     lengths = list(lengths)
     if not lengths:
@@ -93,7 +93,7 @@ def length_histogram(lengths: Iterable[int], k: int) -> list[tuple[str, int]]:
     while e <= max(lengths):
         edges.add(e)
         e *= 2
-    edges.add(k)
+    edges.add(scored_steps)
     edges = sorted(edges)
     counts: Counter = Counter()
     for n in lengths:
@@ -103,14 +103,14 @@ def length_histogram(lengths: Iterable[int], k: int) -> list[tuple[str, int]]:
     for i, lo in enumerate(edges):
         hi = edges[i + 1] - 1 if i + 1 < len(edges) else None
         label = f"{lo}" if hi == lo else (f"{lo}-{hi}" if hi is not None else f"≥{lo}")
-        mark = "  (≥K: has windows)" if lo >= k else "  (<K: no window)"
+        mark = "  (≥K: has windows)" if lo >= scored_steps else "  (<K: no window)"
         if counts[lo]:
             rows.append((label + mark, counts[lo]))
     return rows
 
 
-def format_histogram(lengths: Iterable[int], k: int) -> str:
-    rows = length_histogram(lengths, k)
+def format_histogram(lengths: Iterable[int], scored_steps: int) -> str:
+    rows = length_histogram(lengths, scored_steps)
     if not rows:
         return "  (no takeover segments)"
     width = max(len(r[0]) for r in rows)

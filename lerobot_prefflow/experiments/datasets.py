@@ -97,13 +97,13 @@ def intervention_bc_dataset(takeovers_root: Path, out: Path, stats_from: Path | 
     return {"segments": segments, "frames": dst.meta.total_frames}
 
 
-def outcome_dataset(sources: Iterable[tuple[Path, float, list[int] | None]], out: Path, num_steps: int,
+def outcome_dataset(sources: Iterable[tuple[Path, float, list[int] | None]], out: Path, scored_steps: int,
                     stride: int = 2) -> dict:
     """Frames with a complete K-step chunk from each `(root, label, episodes or None)` source, role 3."""
     sources = list(sources)
     first = _open(sources[0][0])
     action_dim = first.meta.features["action"]["shape"][0]
-    features = _base_features(first) | pair_features(num_steps, action_dim)
+    features = _base_features(first) | pair_features(scored_steps, action_dim)
     features[OUTCOME] = {"dtype": "float32", "shape": (1,), "names": None}
     dst = _create(out, features, first.meta.fps)
     counts = {0.0: 0, 1.0: 0}
@@ -114,12 +114,12 @@ def outcome_dataset(sources: Iterable[tuple[Path, float, list[int] | None]], out
         for ep, (start, stop) in enumerate(_episode_ranges(src)):
             if keep is not None and ep not in keep:
                 continue
-            rows = list(range(start, stop - num_steps + 1, stride))
+            rows = list(range(start, stop - scored_steps + 1, stride))
             for i in rows:
                 frame = _frame(src, i, cams)
                 frame.update({
-                    HUMAN_CHUNK: actions[i:i + num_steps],
-                    ROBOT_CHUNK: np.zeros((num_steps, action_dim), np.float32),
+                    HUMAN_CHUNK: actions[i:i + scored_steps],
+                    ROBOT_CHUNK: np.zeros((scored_steps, action_dim), np.float32),
                     ROLE: np.array([ROLE_OUTCOME], np.float32),
                     OUTCOME: np.array([label], np.float32),
                     SEED: np.array([0], np.int64),

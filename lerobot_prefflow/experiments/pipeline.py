@@ -23,6 +23,7 @@ from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
+from lerobot_prefflow.package_data import config_file
 from lerobot_prefflow.sim import SIM_VERSION
 
 from .presets import Preset
@@ -30,9 +31,8 @@ from .stages import StageResult, run_stage
 
 logger = logging.getLogger(__name__)
 BIN = Path(sys.executable).parent
-REPO_CONFIGS = Path(__file__).resolve().parents[2] / "configs"
-BASE_CONFIG = REPO_CONFIGS / "sim" / "base_pi05_small.json"
-SCORER_CONFIG = REPO_CONFIGS / "sim" / "scorer_prefflow.json"
+BASE_CONFIG = config_file("sim/base_pi05_small.json")
+SCORER_CONFIG = config_file("sim/scorer_prefflow.json")
 # QGF's failed base rollouts come from the takeovers seed range, above the takeover episodes' own seeds; at most
 # this many times the failures wanted are rolled out (a base that almost never fails gives its critic fewer).
 QGF_ROLLOUT_SEED_OFFSET = 50_000
@@ -300,7 +300,7 @@ class Benchmark:
         def build(tmp: Path) -> dict:
             sources = [(demos.path / "dataset", 1.0, None)]
             sources += [(wave.path / "dataset", 0.0, failed) for wave, failed in kept if failed]
-            info = outcome_dataset(sources, tmp / "dataset", num_steps=10)
+            info = outcome_dataset(sources, tmp / "dataset", scored_steps=10)
             args = [f"--config_path={SCORER_CONFIG}", f"--policy.base_path={(base.path / 'model').resolve()}",
                     f"--policy.feature_cache_dir={self.workdir.resolve() / 'feature_cache'}", "--policy.objective=outcome"]
             ckpt = lerobot_train(tmp, tmp / "dataset", p.scorer_steps, p.scorer_batch, args, seed, "train_qgf",
@@ -333,14 +333,13 @@ class Benchmark:
             envs = [make_env(task, "deploy", p.image_size, p.episode_length) for _ in range(batch_size)]
             try:
                 adapter = LeRobotPolicyAdapter(model.path / "model", env_config_for(task, "deploy", p.image_size,
-                                                                                     p.episode_length))
-                for k, v in overrides.items():
-                    setattr(adapter.policy.config, k, v)
-                grad_norms = _GradNormRecorder(adapter.policy)
+                                                                                     p.episode_length),
+                                               overrides=overrides)
+                guided = adapter.policy.record_guidance_stats() if adapter.policy.name == "prefflow" else []
                 start = time.time()
                 result = evaluate_batched(adapter, task, episode_seeds(purpose, n_episodes), envs)
                 result["wall_s"] = round(time.time() - start, 1)
-                result["grad_norm_per_flow_step"] = grad_norms.mean_per_step()
+                result["grad_norm_per_flow_step"] = mean_grad_norm_per_flow_step(guided)
             finally:
                 for env in envs:
                     env.close()
@@ -352,31 +351,15 @@ class Benchmark:
                            inputs, build)
 
 
-class _GradNormRecorder:
-    """Collects ‖∇F‖ per flow step from a prefflow policy's guidance stats after every chunk."""
+def mean_grad_norm_per_flow_step(chunks: list) -> list[float] | None:
+    """Mean ‖∇F‖ at each flow step over guided chunks' `GuidanceStats` (each episode of a batched chunk counts)."""
+    chunks = [c for c in chunks if c.grad_norms]
+    if not chunks:
+        return None
+    import torch
 
-    def __init__(self, policy):
-        self.per_step: list[list[float]] = []
-        if getattr(policy, "name", None) != "prefflow":
-            return
-        original = policy.predict_action_chunk
-
-        def wrapped(*args, **kwargs):
-            out = original(*args, **kwargs)
-            stats = getattr(policy, "last_guidance_stats", None)
-            if stats is not None and stats.grad_norms:  # per-episode norms, so batched chunks weigh per episode
-                self.per_step.append([g.detach().flatten().float() for g in stats.grad_norms])
-            return out
-
-        policy.predict_action_chunk = wrapped
-
-    def mean_per_step(self) -> list[float] | None:
-        if not self.per_step:
-            return None
-        import torch
-
-        steps = len(self.per_step[0])
-        return [float(torch.cat([c[i] for c in self.per_step]).nanmean()) for i in range(steps)]
+    steps = len(chunks[0].grad_norms)
+    return [float(torch.cat([c.grad_norms[i].flatten().float() for c in chunks]).nanmean()) for i in range(steps)]
 
 
 def deploy_fingerprint(task: str) -> str:

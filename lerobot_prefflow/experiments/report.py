@@ -6,6 +6,7 @@ import json
 import platform
 from pathlib import Path
 
+from ..extras import require_extra
 from .stats import wilson_interval
 
 METHOD_NAMES = {
@@ -149,11 +150,17 @@ def machine_description() -> str:
     return f"{platform.platform()}, {os.cpu_count()} CPU cores, Python {platform.python_version()}, no GPU"
 
 
-def _plot_data_curve(results: dict, path: Path) -> None:
-    import matplotlib
-
+def _pyplot():
+    """matplotlib's pyplot on the file-only Agg backend (the `[bench]` extra)."""
+    matplotlib = require_extra("matplotlib", "bench", "The benchmark's figures")
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _plot_data_curve(results: dict, path: Path) -> None:
+    plt = _pyplot()
 
     curve = results["data_curve"]
     fig, ax = plt.subplots(figsize=(4.5, 3.2))
@@ -169,10 +176,7 @@ def _plot_data_curve(results: dict, path: Path) -> None:
 
 
 def _plot_grad_norms(results: dict, path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = _pyplot()
 
     series = results.get("grad_norms", {})
     if series and all(len(norms) == 1 for per_task in series.values() for norms in per_task.values() if norms):
@@ -196,10 +200,7 @@ def _plot_grad_norms(results: dict, path: Path) -> None:
 
 def _plot_single_step_grad_norms(series: dict[str, dict[str, list[float]]], path: Path) -> None:
     """Grouped bars of the mean ‖∇F‖ at the deployed sampler's single flow step: methods × tasks."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = _pyplot()
 
     methods = list(series)
     tasks = sorted({task for per_task in series.values() for task in per_task})

@@ -19,6 +19,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from ..atomic import replace_folder
+
 logger = logging.getLogger(__name__)
 STAGE_FILE = "stage.json"
 
@@ -58,7 +60,5 @@ def run_stage(name: str, out_dir: Path, inputs: dict[str, Any], build: Callable[
     info["seconds"] = round(time.time() - start, 1)
     (tmp / STAGE_FILE).write_text(json.dumps({"name": name, "key": key, "inputs": inputs, "info": info},
                                              indent=2, default=str))
-    if out_dir.exists():
-        shutil.rmtree(out_dir)
-    tmp.rename(out_dir)
+    replace_folder(tmp, out_dir)
     return StageResult(name, out_dir, key, False, info)

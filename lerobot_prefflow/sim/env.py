@@ -30,10 +30,10 @@ if os.environ["MUJOCO_GL"] in ("egl", "osmesa"):
     os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
 
 import gymnasium as gym  # noqa: E402
-import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 from gymnasium import spaces  # noqa: E402
 
+from lerobot_prefflow.extras import require_extra  # noqa: E402
 from lerobot_prefflow.sim import scene  # noqa: E402
 from lerobot_prefflow.sim.tasks import (  # noqa: E402
     STATE_NAMES,
@@ -45,6 +45,8 @@ from lerobot_prefflow.sim.tasks import (  # noqa: E402
     world_to_frame,
     wrap_angle,
 )
+
+mujoco = require_extra("mujoco", "sim", "The simulated insertion env")
 
 MAX_STEP_POS = 0.01  # m per control step in x and y (0.3 m/s)
 MAX_STEP_Z = 0.002  # m per control step in z (6 cm/s). Faster descents let the soft contact "capture" a peg

@@ -7,13 +7,13 @@ root only after ``finalize()``, so an interrupted run never leaves a folder that
 from __future__ import annotations
 
 import contextlib
-import os
 import shutil
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import numpy as np
 
+from lerobot_prefflow.atomic import partial_sibling, replace_folder
 from lerobot_prefflow.data.stats import write_global_quantiles
 from lerobot_prefflow.sim.tasks import ACTION_NAMES, STATE_NAMES, get_task
 
@@ -63,7 +63,7 @@ def atomic_dataset(root: str | Path, repo_id: str, features: dict, fps: int = 30
     if root.exists() and not overwrite:
         raise FileExistsError(f"{root} already exists; pass --overwrite to replace it or choose another --output.root")
     root.parent.mkdir(parents=True, exist_ok=True)
-    tmp = root.parent / f".{root.name}.partial-{os.getpid()}"
+    tmp = partial_sibling(root)
     if tmp.exists():
         shutil.rmtree(tmp)
     ds = LeRobotDataset.create(repo_id=repo_id, fps=fps, features=features, root=tmp, robot_type=robot_type,
@@ -81,13 +81,7 @@ def atomic_dataset(root: str | Path, repo_id: str, features: dict, fps: int = 30
             if ok:
                 raise
         if ok:
-            if root.exists():
-                trash = root.parent / f".{root.name}.old-{os.getpid()}"
-                root.rename(trash)
-                tmp.rename(root)
-                shutil.rmtree(trash, ignore_errors=True)
-            else:
-                tmp.rename(root)
+            replace_folder(tmp, root)
         else:
             shutil.rmtree(tmp, ignore_errors=True)
 

@@ -199,14 +199,29 @@ class BiasedScriptedPolicy:
         return self.expert.act(self.env.privileged_state())
 
 
+def cli_overrides(overrides: dict) -> list[str]:
+    """`{"guidance_weight": 0.5, "max_guidance_norm": None}` → `["--guidance_weight=0.5", "--max_guidance_norm=null"]`,
+    the form LeRobot's `PreTrainedConfig.from_pretrained(..., cli_overrides=...)` parses."""
+    def text(value) -> str:
+        if value is None:
+            return "null"
+        if isinstance(value, bool):
+            return str(value).lower()
+        return str(value)
+
+    return [f"--{name}={text(value)}" for name, value in overrides.items()]
+
+
 class LeRobotPolicyAdapter:
     """A frozen LeRobot policy, run exactly as ``lerobot-eval``'s rollout runs it, on a single (unbatched) env.
 
     ``make_policy(cfg, env_cfg=...)`` + ``make_pre_post_processors(...)`` with the device override, the env's
     ``get_env_processors()``, ``preprocess_observation`` + ``task``, ``select_action`` under ``inference_mode``.
+    ``overrides`` are policy config fields set as ``lerobot-eval --policy.<name>=<value>`` sets them (e.g.
+    ``{"guidance_weight": 0.5}``), so the config is validated with them before the policy is built.
     """
 
-    def __init__(self, policy_path: str | Path, env_cfg, device: str = "cpu"):
+    def __init__(self, policy_path: str | Path, env_cfg, device: str = "cpu", overrides: dict | None = None):
         import torch  # noqa: F401
         from lerobot.configs.policies import PreTrainedConfig
         from lerobot.envs import make_env_pre_post_processors
@@ -214,7 +229,7 @@ class LeRobotPolicyAdapter:
         from lerobot.utils.import_utils import register_third_party_plugins
 
         register_third_party_plugins()
-        cfg = PreTrainedConfig.from_pretrained(str(policy_path))
+        cfg = PreTrainedConfig.from_pretrained(str(policy_path), cli_overrides=cli_overrides(overrides or {}))
         cfg.pretrained_path = Path(policy_path)
         cfg.device = device
         self.cfg = cfg

@@ -10,9 +10,10 @@ from typing import Literal
 from lerobot.configs import NormalizationMode, PreTrainedConfig
 from lerobot.optim import AdamWConfig, CosineDecayWithWarmupSchedulerConfig
 
+from ...backbones.protocol import FEATURE_SOURCES, FeatureSource
+
 InferenceMode = Literal["guided", "rerank", "base"]
 Objective = Literal["preference", "outcome"]
-FeatureSource = Literal["prefix_embeddings", "prefix_hidden_states"]
 
 
 @PreTrainedConfig.register_subclass("prefflow")
@@ -54,6 +55,9 @@ class PrefflowConfig(PreTrainedConfig):
     inference_mode: InferenceMode = "guided"
     guidance_weight: float = 1.0  # λ; 0 reproduces the base exactly
     max_guidance_norm: float | None = None  # optional cap on ‖λ∇F‖ per flow step
+    # Only these action dims (indices into the base's real action vector) are guided; null: all of them. For
+    # example, leave a gripper dim to the base, or probe which dims a scorer's guidance helps.
+    guided_dims: list[int] | None = None
     rerank_candidates: int = 5
     num_inference_steps: int | None = None  # None: the base's own
     # torch.compile each flow step's guidance (∇F, finite check, cap, update) into one graph: 1.4-1.9x cheaper on
@@ -115,14 +119,17 @@ class PrefflowConfig(PreTrainedConfig):
                 f"prefflow: `inference_mode` must be 'guided', 'rerank' or 'base', got {self.inference_mode!r}."
             )
         if self.feature_cache_dtype not in ("float16", "float32"):
-            raise ValueError(f"prefflow: `feature_cache_dtype` must be float16 or float32, got {self.feature_cache_dtype!r}.")
+            raise ValueError(
+                f"prefflow: `feature_cache_dtype` must be float16 or float32, got {self.feature_cache_dtype!r}.")
         if self.objective not in ("preference", "outcome"):
             raise ValueError(f"prefflow: `objective` must be 'preference' or 'outcome', got {self.objective!r}.")
-        if self.feature_source not in ("prefix_embeddings", "prefix_hidden_states"):
+        if self.feature_source not in FEATURE_SOURCES:
             raise ValueError(
-                "prefflow: `feature_source` must be 'prefix_embeddings' or 'prefix_hidden_states', got "
-                f"{self.feature_source!r}."
-            )
+                f"prefflow: `feature_source` must be one of {FEATURE_SOURCES}, got {self.feature_source!r}.")
+        if self.guided_dims is not None and (not self.guided_dims or len(set(self.guided_dims)) != len(self.guided_dims)
+                                             or min(self.guided_dims) < 0):
+            raise ValueError(f"prefflow: `guided_dims` must list distinct action dims ≥ 0 (or be null for all), got "
+                             f"{self.guided_dims}.")
         if self.max_guidance_norm is not None and self.max_guidance_norm <= 0:
             raise ValueError(f"prefflow: `max_guidance_norm` must be > 0 or null, got {self.max_guidance_norm}.")
         if self.num_inference_steps is not None and self.num_inference_steps <= 0:

@@ -11,6 +11,7 @@ from __future__ import annotations
 import builtins
 import logging
 from collections import deque
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch
@@ -20,7 +21,7 @@ from lerobot.policies.common.flow_matching import euler_integrate
 from lerobot.policies.pretrained import PreTrainedPolicy, T
 from lerobot.utils.constants import ACTION
 
-from ...backbone import PI05Backbone
+from ...backbones.pi05 import PI05Backbone
 from ...base import (
     BASE_WEIGHTS,
     BaseResolutionError,
@@ -40,19 +41,19 @@ from ...data.schema import (
     check_pairs_features,
 )
 from ...feature_cache import stop_decoding_videos
-from ...hub import PrefflowHubMixin
 from ...guidance import CompiledGuidance, GuidanceStats, rerank_chunks, sample_guided_chunk
 from ...losses import (
     bradley_terry_loss,
     gradient_cap_loss,
-    gradient_norm,
     noisy_anchor_actions,
-    pair_accuracy,
     total_preference_loss,
     zero_gradient_loss,
 )
-from ...scorer import PreferenceScorer, score_and_gradient
+from ...metrics import PairMetrics
+from ...scorer import PreferenceScorer
+from ...scoring import score_and_gradient
 from .configuration_prefflow import PrefflowConfig
+from .hub_mixin import PrefflowHubMixin
 
 logger = logging.getLogger(__name__)
 
@@ -64,6 +65,19 @@ def flipped_pairs(indices: Tensor, fraction: float, seed: int) -> Tensor:
         return torch.zeros_like(indices, dtype=torch.bool)
     mixed = (indices.long() * 2654435761 + seed * 40503 + 12345) % (1 << 32)
     return mixed.double() / float(1 << 32) < fraction
+
+
+@dataclass
+class ScoredBatch:
+    """F and ∇ₐF of one batch of pairs and anchors (`PrefflowPolicy.score_batch`); None where a part is absent."""
+
+    zero: Tensor  # 0, on the scorer's graph: the value of an empty loss term
+    preferred_scores: Tensor | None = None  # (N,) pairs
+    rejected_scores: Tensor | None = None
+    preferred_grads: Tensor | None = None  # (N, K, A)
+    rejected_grads: Tensor | None = None
+    anchor_grads: Tensor | None = None  # (M, K, A) at the expert's chunks a^E
+    noisy_anchor_grads: Tensor | None = None  # at a^E + ε, what the zero-gradient loss penalises
 
 
 class PrefflowPolicy(PrefflowHubMixin, PreTrainedPolicy):
@@ -111,19 +125,23 @@ class PrefflowPolicy(PrefflowHubMixin, PreTrainedPolicy):
             )
         if dataset_meta is not None:
             check_pairs_features(dataset_meta.features, k, action_dim)
+        if config.guided_dims is not None and max(config.guided_dims) >= action_dim:
+            raise ValueError(f"prefflow: `guided_dims` {config.guided_dims} names dims the base does not have: its "
+                             f"actions have {action_dim} dims (0 … {action_dim - 1}).")
 
         # 3. The only trainable part.
         self.scorer = PreferenceScorer(
             conditioning_dim=self.backbone.conditioning_dim,
             action_dim=action_dim,
-            num_steps=k,
+            scored_steps=k,
             width=config.scorer_width,
             num_heads=config.scorer_heads,
             num_layers=config.scorer_layers,
             temporal_self_attention=config.temporal_self_attention,
             dropout=config.scorer_dropout,
         ).to(self.backbone.device)
-        self.last_guidance_stats: GuidanceStats | None = None
+        self.last_guidance_stats: GuidanceStats | None = None  # the latest guided chunk's
+        self._guidance_log: list[GuidanceStats] | None = None
         self._feature_cache = None
         if config.use_feature_cache and dataset_meta is not None:
             self._feature_cache = self._open_feature_cache(resolved, fingerprint, dataset_meta)
@@ -186,6 +204,53 @@ class PrefflowPolicy(PrefflowHubMixin, PreTrainedPolicy):
         self._action_queue = deque(maxlen=self.config.n_action_steps)
 
     # ----------------------------------------------------------------------------------------------------------
+    def score_batch(self, batch: dict[str, Tensor], *, create_graph: bool, flip_labels: bool, use_cache: bool,
+                    clean_anchors: bool = False, noisy_anchors: bool = True,
+                    generator: torch.Generator | None = None) -> ScoredBatch:
+        """F and ∇ₐF on a preprocessed batch of pairs (role 1) and anchors (role 2), as the objective sees them.
+
+        Pairs are scored in one call (preferred chunks, then rejected); with `flip_labels` the randomised-label
+        control swaps some (`label_flip_fraction`). Anchors get ∇F at a^E (`clean_anchors`) and/or at a^E + ε,
+        ε ~ N(0, σ_a²) drawn from `generator` (`noisy_anchors`). `create_graph` keeps the gradients differentiable
+        w.r.t. the scorer (training); `use_cache` reads the conditioning from the feature cache when there is one.
+        """
+        cfg, k = self.config, self.config.scored_steps
+        if use_cache:
+            tokens, token_mask = self.conditioning(batch)
+        else:
+            with torch.no_grad():
+                encoded = self.backbone.encode(batch)
+            tokens, token_mask = encoded.tokens, encoded.mask
+        context = self.scorer.project_context(tokens)
+        role = batch[ROLE].reshape(-1)
+        pairs, anchors = role == ROLE_PAIR, role == ROLE_ANCHOR
+        human = batch[HUMAN_CHUNK][:, :k].float()
+        robot = batch[ROBOT_CHUNK][:, :k].float()
+        scored = ScoredBatch(zero=context.sum() * 0.0)  # keeps empty loss terms on the graph
+        if pairs.any():
+            flip = flipped_pairs(batch["index"].reshape(-1), cfg.label_flip_fraction, cfg.label_flip_seed) \
+                if flip_labels and cfg.label_flip_fraction > 0 else torch.zeros_like(pairs)
+            flip = flip[pairs].to(human.device)[:, None, None]
+            h, r = human[pairs], robot[pairs]
+            preferred, rejected = torch.where(flip, r, h), torch.where(flip, h, r)
+            ctx, mask = context[pairs], token_mask[pairs]
+            scores, grads = score_and_gradient(
+                self.scorer, torch.cat([ctx, ctx]), torch.cat([mask, mask]), torch.cat([preferred, rejected]),
+                create_graph=create_graph,
+            )
+            scored.preferred_scores, scored.rejected_scores = scores.chunk(2)
+            scored.preferred_grads, scored.rejected_grads = grads.chunk(2)
+        if anchors.any():
+            ctx, mask, expert = context[anchors], token_mask[anchors], human[anchors]
+            if clean_anchors:
+                _, scored.anchor_grads = score_and_gradient(self.scorer, ctx, mask, expert, create_graph=create_graph)
+            if noisy_anchors:
+                noisy = noisy_anchor_actions(expert.cpu() if generator is not None else expert, cfg.anchor_noise_std,
+                                             generator).to(expert.device)
+                _, scored.noisy_anchor_grads = score_and_gradient(self.scorer, ctx, mask, noisy,
+                                                                  create_graph=create_graph)
+        return scored
+
     def forward(self, batch: dict[str, Tensor], reduction: str = "mean") -> tuple[Tensor, dict]:
         """The PreferenceFlow objective on a batch of pairs and anchors (paper Eq. "total-pref-loss")."""
         if reduction != "mean":
@@ -194,54 +259,65 @@ class PrefflowPolicy(PrefflowHubMixin, PreTrainedPolicy):
         missing = [key for key in (HUMAN_CHUNK, ROBOT_CHUNK, ROLE) if key not in batch]
         if missing:
             raise KeyError(f"prefflow: the batch has no {missing}; train on a dataset made by `prefflow-pairs`.")
-        cfg, k = self.config, self.config.scored_steps
-        tokens, token_mask = self.conditioning(batch)
-        context = self.scorer.project_context(tokens)
+        cfg = self.config
         if cfg.objective == "outcome":
-            return self._outcome_loss(batch, context, token_mask)
-        role = batch[ROLE].reshape(-1)
-        pairs, anchors = role == ROLE_PAIR, role == ROLE_ANCHOR
-        human = batch[HUMAN_CHUNK][:, :k].float()
-        robot = batch[ROBOT_CHUNK][:, :k].float()
-        zero = context.sum() * 0.0  # keeps empty terms on the graph
-        logs: dict[str, float] = {"n_pairs": float(pairs.sum()), "n_anchors": float(anchors.sum())}
-
-        pref_loss = cap_loss = zero_loss = zero
-        if pairs.any():
-            flip = flipped_pairs(batch["index"].reshape(-1), cfg.label_flip_fraction, cfg.label_flip_seed) \
-                if cfg.label_flip_fraction > 0 else torch.zeros_like(pairs)
-            flip = flip[pairs].to(human.device)[:, None, None]
-            h, r = human[pairs], robot[pairs]
-            preferred, rejected = torch.where(flip, r, h), torch.where(flip, h, r)
-            ctx, mask = context[pairs], token_mask[pairs]
-            scores, grads = score_and_gradient(
-                self.scorer, torch.cat([ctx, ctx]), torch.cat([mask, mask]), torch.cat([preferred, rejected]),
-                create_graph=True,
-            )
-            s_pref, s_rej = scores.chunk(2)
-            g_pref, g_rej = grads.chunk(2)
-            pref_loss = bradley_terry_loss(s_pref, s_rej, cfg.temperature)
-            cap_loss = gradient_cap_loss(g_pref, g_rej, cfg.grad_cap)
-            with torch.no_grad():
-                norms = gradient_norm(grads)
-                logs.update(
-                    pair_accuracy=pair_accuracy(s_pref, s_rej).item(),
-                    score_margin=(s_pref - s_rej).mean().item(),
-                    grad_norm_pairs=norms.mean().item(),
-                    grad_norm_pairs_max=norms.max().item(),
-                    frac_above_cap=(norms > cfg.grad_cap).float().mean().item(),
-                )
-        if anchors.any() and cfg.lambda_zero > 0:
-            noisy = noisy_anchor_actions(human[anchors], cfg.anchor_noise_std)
-            _, g_anchor = score_and_gradient(self.scorer, context[anchors], token_mask[anchors], noisy,
-                                             create_graph=True)
-            zero_loss = zero_gradient_loss(g_anchor)
-            logs["grad_norm_anchors"] = gradient_norm(g_anchor).mean().item()
-
+            tokens, token_mask = self.conditioning(batch)
+            return self._outcome_loss(batch, self.scorer.project_context(tokens), token_mask)
+        scored = self.score_batch(batch, create_graph=True, flip_labels=True, use_cache=True,
+                                  noisy_anchors=cfg.lambda_zero > 0)
+        pref_loss = cap_loss = zero_loss = scored.zero
+        metrics = PairMetrics(cfg.grad_cap)
+        if scored.preferred_scores is not None:
+            pref_loss = bradley_terry_loss(scored.preferred_scores, scored.rejected_scores, cfg.temperature)
+            cap_loss = gradient_cap_loss(scored.preferred_grads, scored.rejected_grads, cfg.grad_cap)
+            metrics.add_pairs(scored.preferred_scores.detach(), scored.rejected_scores.detach(),
+                              scored.preferred_grads, scored.rejected_grads)
+        if scored.noisy_anchor_grads is not None:
+            zero_loss = zero_gradient_loss(scored.noisy_anchor_grads)
+            metrics.add_anchors(noisy_grads=scored.noisy_anchor_grads)
         loss = total_preference_loss(pref_loss, cap_loss, zero_loss, cfg.lambda_cap, cfg.lambda_zero)
+        role = batch[ROLE].reshape(-1)
+        logs: dict[str, float] = {"n_pairs": float((role == ROLE_PAIR).sum()),
+                                  "n_anchors": float((role == ROLE_ANCHOR).sum())}
+        logs.update({key: value for key, value in metrics.compute().items()
+                     if value is not None and not key.startswith("n_")})
         logs.update(loss=loss.item(), loss_pref=pref_loss.item(), loss_cap=cap_loss.item(),
                     loss_zero=zero_loss.item())
         return loss, logs
+
+    def validation_metrics(self, preprocessor, dataset, *, max_frames: int | None = 512, batch_size: int = 16,
+                           anchor_noise_seed: int = 0) -> dict:
+        """`PairMetrics` of this scorer on a pairs dataset (the model card's numbers), with the true labels.
+
+        `max_frames` frames evenly spread over the dataset (all when None), each encoded by the base (never the
+        training cache); anchors at a^E and at a^E + ε from a generator seeded `anchor_noise_seed`. Returns plain
+        floats and counts: pair_accuracy, score_margin, grad_norm_pairs (both chunks of each pair),
+        grad_norm_pairs_max, frac_above_cap, grad_norm_anchors, grad_norm_anchors_noisy, n_pairs, n_anchors,
+        n_frames.
+        """
+        n = len(dataset)
+        indices = list(range(n))
+        if max_frames is not None and n > max_frames:
+            indices = sorted({round(i * (n - 1) / (max_frames - 1)) for i in range(max_frames)})
+        loader = torch.utils.data.DataLoader(torch.utils.data.Subset(dataset, indices), batch_size=batch_size,
+                                             shuffle=False, num_workers=0)
+        generator = torch.Generator().manual_seed(anchor_noise_seed)
+        metrics = PairMetrics(self.config.grad_cap)
+        was_training = self.training
+        self.eval()
+        try:
+            for raw in loader:
+                with torch.enable_grad(), torch.inference_mode(False):
+                    scored = self.score_batch(preprocessor(raw), create_graph=False, flip_labels=False,
+                                              use_cache=False, clean_anchors=True, generator=generator)
+                if scored.preferred_scores is not None:
+                    metrics.add_pairs(scored.preferred_scores.detach(), scored.rejected_scores.detach(),
+                                      scored.preferred_grads, scored.rejected_grads)
+                if scored.anchor_grads is not None:
+                    metrics.add_anchors(scored.anchor_grads, scored.noisy_anchor_grads)
+        finally:
+            self.train(was_training)
+        return {**metrics.compute(), "n_frames": len(indices)}
 
     def _outcome_loss(self, batch: dict[str, Tensor], context: Tensor, mask: Tensor) -> tuple[Tensor, dict]:
         """QGF baseline: F(s, a) as the logit of success, fitted to binary trajectory outcomes."""
@@ -281,12 +357,20 @@ class PrefflowPolicy(PrefflowHubMixin, PreTrainedPolicy):
             chunk = sample_guided_chunk(
                 self.backbone, encoded, self.scorer, cfg.guidance_weight, cfg.scored_steps, noise=noise,
                 num_steps=steps, max_guidance_norm=cfg.max_guidance_norm, stats=self.last_guidance_stats,
-                compiled=self._compiled_guidance(),
+                compiled=self._compiled_guidance(), guided_dims=cfg.guided_dims,
             )
+            if self._guidance_log is not None:
+                self._guidance_log.append(self.last_guidance_stats)
             if self.last_guidance_stats.non_finite_steps:
                 logger.warning("prefflow: %d flow steps had a non-finite ∇F and were left unguided.",
                                self.last_guidance_stats.non_finite_steps)
         return chunk[:, :, : self.backbone.action_dim]
+
+    def record_guidance_stats(self) -> list[GuidanceStats]:
+        """From now on keep every guided chunk's `GuidanceStats` (‖∇F‖ per flow step, non-finite and capped steps)
+        in the returned list, e.g. to plot ‖∇F‖ over a whole evaluation."""
+        self._guidance_log = []
+        return self._guidance_log
 
     def _compiled_guidance(self) -> CompiledGuidance | None:
         """The compiled guidance step when `compile_guidance` is on (built once: compiled code is cached per input

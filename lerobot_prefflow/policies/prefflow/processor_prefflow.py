@@ -32,7 +32,7 @@ from lerobot.processor.converters import (
 )
 from lerobot.utils.constants import ACTION
 
-from ...base import ResolvedBase, resolve_base
+from ...base import load_base_processors, resolve_base
 from ...data.schema import CHUNK_KEYS
 from .configuration_prefflow import PrefflowConfig
 
@@ -74,19 +74,6 @@ def _rebuild(step: Any, cls: type) -> Any:
               eps=step.eps, normalize_observation_keys=step.normalize_observation_keys)
     new.load_state_dict(step.state_dict())
     return new
-
-
-def load_base_processors(resolved: ResolvedBase) -> tuple[PolicyProcessorPipeline, PolicyProcessorPipeline]:
-    """The base checkpoint's saved pre/post-processors, loaded as lerobot-eval would load them."""
-    pre = PolicyProcessorPipeline.from_pretrained(
-        resolved.path, config_filename="policy_preprocessor.json",
-        to_transition=batch_to_transition, to_output=transition_to_batch,
-    )
-    post = PolicyProcessorPipeline.from_pretrained(
-        resolved.path, config_filename="policy_postprocessor.json",
-        to_transition=policy_action_to_transition, to_output=transition_to_policy_action,
-    )
-    return pre, post
 
 
 def make_prefflow_pre_post_processors(

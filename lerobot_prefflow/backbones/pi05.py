@@ -1,15 +1,9 @@
-"""The interface between PreferenceFlow and a frozen flow policy, and its implementation for LeRobot's pi05.
-
-The scorer, the losses and the sampler only need four things from the base: encode an observation once
-(conditioning tokens + mask, plus whatever the sampler reuses), the velocity at (x_t, t), the time convention, and
-which action dims are real. `PI05Backbone` provides them by calling pi05's own `embed_prefix`, prefix forward and
-`denoise_step`; nothing of pi05 is re-implemented.
-"""
+"""`FlowBackbone` over LeRobot's `PI05Policy` (pi05, pi05_small): its own `embed_prefix`, prefix forward and
+`denoise_step`, called as `PI05Pytorch.sample_actions` calls them; nothing of pi05 is re-implemented."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
-from typing import Any, Literal, Protocol
+from dataclasses import replace
 
 import torch
 from torch import Tensor
@@ -18,60 +12,19 @@ from lerobot.policies.common.vla_utils import make_att_2d_masks, prepare_attenti
 from lerobot.policies.pi05.modeling_pi05 import PI05Policy
 from lerobot.utils.constants import OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TOKENS
 
-FeatureSource = Literal["prefix_embeddings", "prefix_hidden_states"]
-
-
-@dataclass
-class EncodedObservation:
-    """One prefix pass of the frozen base, reused by every flow step of one chunk.
-
-    Attributes:
-        tokens: (B, P, D) float32 conditioning tokens Z_s read by the scorer.
-        mask: (B, P) bool, True for valid tokens (m_s).
-        sampler_state: whatever the base's velocity needs again (pi05: prefix pad mask + KV cache).
-    """
-
-    tokens: Tensor
-    mask: Tensor
-    sampler_state: Any
-
-    @property
-    def batch_size(self) -> int:
-        return self.tokens.shape[0]
-
-
-class FlowBackbone(Protocol):
-    """What PreferenceFlow needs from a frozen flow-matching policy."""
-
-    #: "noise_at_1": x_t = t·noise + (1 − t)·action, sampled from t = 1 to t = 0 with dt = −1/T (pi05/openpi).
-    time_convention: str
-    chunk_size: int  # H, steps per sampled chunk
-    padded_action_dim: int  # width of x_t and v (pi05: max_action_dim = 32)
-    action_dim: int  # real action dims; the rest is padding and never guided
-    conditioning_dim: int  # D of the conditioning tokens
-    num_inference_steps: int
-
-    def encode(self, batch: dict[str, Tensor]) -> EncodedObservation: ...
-
-    def velocity(self, encoded: EncodedObservation, x_t: Tensor, t: Tensor) -> Tensor: ...
-
-    def sample_noise(self, batch_size: int, device: torch.device) -> Tensor: ...
-
-    def repeat(self, encoded: EncodedObservation, n: int) -> EncodedObservation: ...
+from .protocol import FEATURE_SOURCES, NOISE_AT_1, EncodedObservation, FeatureSource
 
 
 class PI05Backbone:
     """`FlowBackbone` over a LeRobot `PI05Policy` (pi05 or pi05_small)."""
 
-    time_convention = "noise_at_1"
+    time_convention = NOISE_AT_1
 
     def __init__(self, policy: PI05Policy, feature_source: FeatureSource = "prefix_hidden_states"):
         if not isinstance(policy, PI05Policy):
             raise TypeError(f"PI05Backbone needs a PI05Policy, got {type(policy).__name__}.")
-        if feature_source not in ("prefix_embeddings", "prefix_hidden_states"):
-            raise ValueError(
-                f"feature_source must be 'prefix_embeddings' or 'prefix_hidden_states', got {feature_source!r}."
-            )
+        if feature_source not in FEATURE_SOURCES:
+            raise ValueError(f"feature_source must be one of {FEATURE_SOURCES}, got {feature_source!r}.")
         self.policy = policy
         self.model = policy.model
         self.feature_source = feature_source

@@ -1,0 +1,176 @@
+"""The paper's protocol on one task: every method's evaluation, λ chosen on validation seeds, latency and videos.
+
+`run_task` builds (or reads from the stage caches) every stage a task needs, in the order of the paper's tables.
+"""
+
+from __future__ import annotations
+
+import json
+import statistics
+import time
+
+from .pipeline import SCORER_VARIANTS, Benchmark, episodes_for_data_size
+
+
+def choose_lambda(bench: Benchmark, task: str, model, label: str, grid: list[float], extra: dict | None = None):
+    """Best validation success over `grid` (ties → the smaller λ, the more conservative choice)."""
+    p = bench.preset
+    scores = []
+    for lam in grid:
+        res = bench.evaluate(task, model, f"{label}_val", "validation", p.val_episodes,
+                             {"guidance_weight": lam, **(extra or {})})
+        scores.append((res.info["success_rate"], -lam, lam))
+    best = max(scores)
+    return best[2], {lam: s for s, _, lam in scores}
+
+
+def run_task(bench: Benchmark, task: str, until: str, measure_latency_now: bool = True) -> dict:
+    p = bench.preset
+    seed = p.training_seeds[0]
+    out: dict = {"methods": {}, "grad_norms": {}, "data": {}}
+    demos = bench.demos(task)
+    if until == "demos":
+        return out
+    base = bench.deployed_base(task, bench.base(task, demos))
+    if until == "base":
+        return out
+    takeovers = bench.takeovers(task, base)
+    out["data"] = {"demos": demos.info.get("episodes"), "takeover_episodes": takeovers.info.get("episodes"),
+                   "takeover_seconds": takeovers.info.get("takeover_seconds_per_episode"),
+                   "base_success_with_takeovers": 100 * takeovers.info.get("success_rate", 0.0)}
+    if until == "takeovers":
+        return out
+    pairs = bench.pairs(task, base, takeovers, demos)
+    out["data"].update(pairs=pairs.info.get("pairs"), anchors=pairs.info.get("anchors"))
+    if until == "pairs":
+        return out
+    variants = SCORER_VARIANTS if p.ablations else {"full": SCORER_VARIANTS["full"]}
+    scorers = {v: bench.scorer(task, base, pairs, v, seed) for v in variants}
+    subsets = {}
+    for n in p.data_sizes:
+        if 0 < n < p.takeover_episodes:
+            subsets[n] = bench.scorer(task, base, pairs, "full", seed,
+                                      episodes=episodes_for_data_size(pairs.path / "dataset", n), label=f"data{n}")
+    if until == "scorers":
+        return out
+    bc = bench.intervention_bc(task, base, takeovers, demos, seed)
+    qgf = bench.qgf(task, base, demos, seed)
+    out["data"].update(qgf_rollouts=qgf.info.get("rollout_episodes"),
+                       qgf_failed_rollouts=qgf.info.get("failed_rollouts_used"))
+    if until == "baselines":
+        return out
+
+    # Evaluations: λ chosen on validation seeds, numbers reported on evaluation seeds.
+    grid = list(p.guidance_grid)
+    n = p.eval_episodes
+    m = out["methods"]
+
+    def report(key: str, model, overrides: dict | None = None, label: str | None = None) -> dict:
+        res = bench.evaluate(task, model, label or key, "evaluation", n, overrides)
+        m[key] = res.info
+        grad = json.loads((res.path / "result.json").read_text()).get("grad_norm_per_flow_step")
+        if grad:
+            out["grad_norms"].setdefault(key, grad)
+        return res.info
+
+    report("frozen", base)
+    report("interv_bc", bc)
+    lam_qgf, _ = choose_lambda(bench, task, qgf, "qgf", grid)
+    report("qgf", qgf, {"guidance_weight": lam_qgf})
+    lam, sweep = choose_lambda(bench, task, scorers["full"], "prefflow", grid)
+    out["chosen_lambda"] = lam
+    out["validation_sweep"] = sweep
+    report("prefflow", scorers["full"], {"guidance_weight": lam})
+    for variant in ("no_cap", "no_zero", "pref_only") if p.ablations else ():
+        report(f"{variant}@fixed", scorers[variant], {"guidance_weight": lam}, label=f"{variant}_fixed")
+        lam_v, _ = choose_lambda(bench, task, scorers[variant], variant, [g for g in grid if g <= lam])
+        out.setdefault("adjusted_lambda", {})[variant] = lam_v
+        if lam_v == lam:  # the same scorer, λ and seeds as the fixed row: reuse it rather than rerun it
+            m[f"{variant}@adjusted"] = m[f"{variant}@fixed"]
+        else:
+            report(f"{variant}@adjusted", scorers[variant], {"guidance_weight": lam_v}, label=f"{variant}_adjusted")
+    for variant in ("temporal_sa", "random_labels", "prefix_embeddings") if p.ablations else ():
+        report(variant, scorers[variant], {"guidance_weight": lam})
+    if p.ablations:
+        report("rerank5", scorers["full"], {"inference_mode": "rerank", "rerank_candidates": 5})
+    curve = {}
+    for size in p.data_sizes:
+        if size == 0:
+            curve[size] = m["frozen"]
+        elif size >= p.takeover_episodes:
+            curve[size] = m["prefflow"]
+        else:
+            curve[size] = report(f"data{size}", subsets[size], {"guidance_weight": lam})
+    out["data_curve"] = curve
+    if measure_latency_now:
+        out["latency"] = measure_latency(bench, task, scorers["full"], lam)
+    out["videos"] = record_videos(bench, task, base, scorers["full"], lam)
+    return out
+
+
+def measure_latency(bench: Benchmark, task: str, scorer, lam: float) -> dict:
+    """Chunk latency of base / guided / rerank modes on one real observation, measured in this run."""
+    import numpy as np
+    import torch
+
+    from lerobot.envs import preprocess_observation
+
+    from lerobot_prefflow.sim.recording import make_env
+    from lerobot_prefflow.sim.takeovers import LeRobotPolicyAdapter, env_config_for
+
+    p = bench.preset
+    env_cfg = env_config_for(task, "deploy", p.image_size, p.episode_length)
+    env = make_env(task, "deploy", p.image_size, p.episode_length)
+    try:
+        obs, _ = env.reset(seed=0)
+        task_text = env.unwrapped.task_description
+    finally:
+        env.close()
+    timings = {}
+    for mode in ("base", "guided", "rerank"):
+        adapter = LeRobotPolicyAdapter(scorer.path / "model", env_cfg,
+                                       overrides={"inference_mode": mode, "guidance_weight": lam})
+        batch = preprocess_observation({"agent_pos": obs["agent_pos"][None],
+                                        "pixels": {k: v[None] for k, v in obs["pixels"].items()}})
+        batch["task"] = [task_text]
+        batch = adapter.preprocessor(adapter.env_preprocessor(batch))
+        samples = []
+        for i in range(p.latency_repeats + 3):
+            start = time.perf_counter()
+            with torch.inference_mode():
+                adapter.policy.predict_action_chunk(batch)
+            if i >= 3:  # warm-up
+                samples.append(1000 * (time.perf_counter() - start))
+        timings[mode] = {"median_ms": statistics.median(samples), "p10_ms": float(np.percentile(samples, 10)),
+                         "p90_ms": float(np.percentile(samples, 90)), "repeats": len(samples)}
+    timings["guided_over_base"] = timings["guided"]["median_ms"] / timings["base"]["median_ms"]
+    timings["rerank_over_base"] = timings["rerank"]["median_ms"] / timings["base"]["median_ms"]
+    return timings
+
+
+def record_videos(bench: Benchmark, task: str, base, scorer, lam: float) -> list[str]:
+    """Frozen and guided rollouts of the same evaluation seed, saved as mp4."""
+    from lerobot_prefflow.sim.recording import make_env, save_video, tile
+    from lerobot_prefflow.sim.seeds import episode_seeds
+    from lerobot_prefflow.sim.takeovers import GateConfig, LeRobotPolicyAdapter, env_config_for, run_takeover_episode
+
+    p = bench.preset
+    out_dir = bench.workdir / "videos"
+    paths = []
+    for seed in episode_seeds("evaluation", p.videos):
+        for label, model, overrides in (("frozen", base, {}), ("prefflow", scorer, {"guidance_weight": lam})):
+            path = out_dir / f"{task}_seed{seed}_{label}.mp4"
+            if not path.exists():
+                env = make_env(task, "deploy", p.image_size, p.episode_length)
+                try:
+                    adapter = LeRobotPolicyAdapter(model.path / "model",
+                                                   env_config_for(task, "deploy", p.image_size, p.episode_length),
+                                                   overrides=overrides)
+                    frames = []
+                    run_takeover_episode(env, adapter, seed, GateConfig(max_takeovers=0),
+                                         on_frame=lambda o, a, h: frames.append(tile(o["pixels"])))
+                    save_video(frames, path)
+                finally:
+                    env.close()
+            paths.append(str(path))
+    return paths

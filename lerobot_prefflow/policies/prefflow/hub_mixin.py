@@ -1,0 +1,129 @@
+"""The Hub behaviour of `PrefflowPolicy`: our model card, scorer-only uploads and safe loading.
+
+LeRobot 0.6.1's end of training calls `policy.push_model_to_hub(cfg, state_dict=..., dataset_meta=...)`, then pushes
+the processors (see `lerobot_prefflow.hub`); `from_pretrained` (lerobot-eval's `make_policy`) downloads only
+`*.json` + `*.safetensors` of the scorer before LeRobot reads it.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import logging
+import os
+from pathlib import Path
+from tempfile import TemporaryDirectory
+from typing import Any
+
+from ...base import BASE_WEIGHTS, BaseResolutionError
+from ...hub.card import dataset_context, render_model_card, training_context
+from ...hub.card_metrics import compute_card_metrics
+from ...hub.download import adopt_trained_fields, base_needed_message, download_scorer
+from ...hub.upload import PushError, finalize_staged, require_repo_id, require_token, upload_scorer_folder
+from .processor_prefflow import make_prefflow_pre_post_processors
+
+logger = logging.getLogger(__name__)
+
+
+class PrefflowHubMixin:
+    """Hub behaviour of `PrefflowPolicy` (model card, scorer-only uploads, safe loading). Mixed in before
+    PreTrainedPolicy, so these override LeRobot's methods of the same names."""
+
+    # -- card -----------------------------------------------------------------------------------------------------
+    def generate_model_card(self, dataset_repo_id: str | None = None, model_type: str | None = None,
+                            license: str | None = None, tags: list[str] | None = None, cfg=None, dataset_meta=None,
+                            *, metrics: dict | None = None, results: Any = None, scorer_file: Path | None = None,
+                            repo_id: str | None = None):
+        """Our card (LeRobot's generic card has no base, no K/λ, no metrics)."""
+        base = getattr(self, "_frozen_base", None)
+        return render_model_card(
+            self.config, repo_id=repo_id or self.config.repo_id, dataset_repo_id=dataset_repo_id,
+            dataset=dataset_context(dataset_meta), training=training_context(cfg), metrics=metrics,
+            results=results if results is not None else os.environ.get("PREFFLOW_CARD_RESULTS") or None,
+            scorer_file=scorer_file, base_type=getattr(getattr(base, "config", None), "type", None),
+        )
+
+    def _stage_and_upload(self, repo_id: str, *, token=None, private=None, branch=None, create_pr=None,
+                          commit_message=None, state_dict=None, cfg=None, dataset_meta=None, metrics=None,
+                          dataset_repo_id=None):
+        with TemporaryDirectory(ignore_cleanup_errors=True) as tmp:
+            staged = Path(tmp) / "scorer"
+            if state_dict is not None:
+                self.save_pretrained(staged, state_dict=state_dict)
+            else:
+                self.save_pretrained(staged)
+            if cfg is not None:
+                cfg.save_pretrained(staged)  # train_config.json, as LeRobot uploads it
+            pinned = finalize_staged(staged)
+            config = self.config
+            card_config = copy.copy(config)  # the card shows the pinned base revision that was uploaded
+            card_config.base_revision = pinned.get("base_revision")
+            original, self.config = self.config, card_config
+            try:
+                card = self.generate_model_card(dataset_repo_id, self.name, config.license, config.tags, cfg=cfg,
+                                                dataset_meta=dataset_meta, metrics=metrics,
+                                                scorer_file=staged / BASE_WEIGHTS, repo_id=repo_id)
+            finally:
+                self.config = original
+            card.save(str(staged / "README.md"))
+            commit = upload_scorer_folder(staged, repo_id, token=token, private=private, branch=branch,
+                                          create_pr=create_pr, commit_message=commit_message)
+        logger.info("prefflow: scorer pushed to %s", getattr(getattr(commit, "repo_url", None), "url", repo_id))
+        return commit
+
+    # -- lerobot-train's end-of-training upload ---------------------------------------------------------------------
+    def push_model_to_hub(self, cfg, peft_model=None, state_dict=None, dataset_meta=None):
+        """Replaces `PreTrainedPolicy.push_model_to_hub` (called by lerobot-train 0.6.1 at the end of training,
+        before it pushes the processors): scorer files + train config + our card, one commit."""
+        if peft_model is not None:
+            raise PushError("prefflow does not support PEFT (`--policy.use_peft`): only the small scorer is trained.")
+        repo_id = require_repo_id(self.config.repo_id)
+        token = require_token()
+        metrics = None
+        if cfg is not None and getattr(cfg, "dataset", None) is not None:
+            try:
+                preprocessor, _ = make_prefflow_pre_post_processors(self.config)
+            except Exception as err:  # noqa: BLE001
+                logger.warning("prefflow: could not rebuild the preprocessor for card metrics: %s", err)
+            else:
+                metrics = compute_card_metrics(self, preprocessor, cfg.dataset.repo_id, cfg.dataset.root,
+                                               cfg.dataset.episodes, cfg.dataset.revision,
+                                               getattr(cfg.dataset, "eval_split", 0.0))
+        return self._stage_and_upload(
+            repo_id, token=token, private=self.config.private, state_dict=state_dict, cfg=cfg,
+            dataset_meta=dataset_meta, metrics=metrics,
+            dataset_repo_id=getattr(getattr(cfg, "dataset", None), "repo_id", None),
+            commit_message="Upload PreferenceFlow scorer, train config and model card",
+        )
+
+    # -- policy.push_to_hub(...) / save_pretrained(push_to_hub=True) ----------------------------------------------
+    def push_to_hub(self, repo_id: str, *, commit_message: str | None = None, private: bool | None = None,
+                    token: str | None = None, branch: str | None = None, create_pr: bool | None = None,
+                    allow_patterns=None, ignore_patterns=None, delete_patterns=None, card_kwargs: dict | None = None):
+        """Scorer-only upload with our card (no processors: push them with `preprocessor.push_to_hub(repo_id)`
+        or publish a whole checkpoint with `prefflow-push`)."""
+        card_kwargs = card_kwargs or {}
+        return self._stage_and_upload(
+            require_repo_id(repo_id), token=require_token(token), private=private, branch=branch,
+            create_pr=create_pr, commit_message=commit_message, metrics=card_kwargs.get("metrics"),
+            dataset_repo_id=card_kwargs.get("dataset_repo_id"),
+        )
+
+    # -- loading -----------------------------------------------------------------------------------------------------
+    @classmethod
+    def from_pretrained(cls, pretrained_name_or_path, *, config=None, revision: str | None = None, **kwargs):
+        """Fetch only `*.json` + `*.safetensors` of the scorer (at `revision`), then LeRobot's loader on that
+        folder; the base is resolved from the config (`base_path`/`base_revision`, overridable)."""
+        source = str(pretrained_name_or_path)
+        label = kwargs.pop("hub_source", None) or source  # what the user asked for (load_scorer passes the repo id)
+        hub_kwargs = {k: kwargs.pop(k) for k in ("cache_dir", "token", "force_download", "local_files_only",
+                                                  "proxies", "resume_download") if k in kwargs}
+        folder = Path(source) if Path(source).is_dir() else download_scorer(source, revision, **hub_kwargs)
+        recorded = json.loads((folder / "config.json").read_text()) if (folder / "config.json").is_file() else {}
+        if config is not None:
+            adopt_trained_fields(config, recorded, source)
+        try:
+            return super().from_pretrained(folder, config=config, **kwargs)
+        except BaseResolutionError as err:
+            used = getattr(config, "base_path", None) if config is not None else recorded.get("base_path")
+            raise BaseResolutionError(f"{err}\n{base_needed_message(label, revision, recorded, used)}") from err

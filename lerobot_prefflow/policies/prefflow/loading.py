@@ -1,0 +1,34 @@
+"""`load_scorer`: a trained scorer with its base and processors, from a local folder or the Hub, in one call."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from lerobot.configs.policies import PreTrainedConfig
+from lerobot.policies.factory import make_pre_post_processors
+
+from ...hub.download import download_scorer
+from .modeling_prefflow import PrefflowPolicy
+
+
+def load_scorer(repo_id_or_path: str | Path, *, revision: str | None = None, base_path: str | None = None,
+                base_revision: str | None = None, device: str | None = None, **config_overrides):
+    """(policy, preprocessor, postprocessor) of a scorer, everything at `revision` (config, weights, processors),
+    its base from the recorded reference or `base_path`/`base_revision`."""
+    source = str(repo_id_or_path)
+    folder = Path(source) if Path(source).is_dir() else download_scorer(source, revision)
+    config = PreTrainedConfig.from_pretrained(folder)
+    if base_path is not None:
+        config.base_path, config.base_revision = str(base_path), base_revision
+    elif base_revision is not None:
+        config.base_revision = base_revision
+    if device is not None:
+        config.device = device
+    for key, value in config_overrides.items():
+        setattr(config, key, value)
+    config.pretrained_path = folder
+    policy = PrefflowPolicy.from_pretrained(folder, config=config, hub_source=source,
+                                            **({"revision": revision} if revision else {}))
+    pre, post = make_pre_post_processors(config, pretrained_path=str(folder),
+                                         preprocessor_overrides={"device_processor": {"device": str(config.device)}})
+    return policy, pre, post

@@ -1,0 +1,78 @@
+"""`prefflow-bench`: run the simulated reproduction of the paper end to end (or one stage), resumably.
+
+    prefflow-bench --preset=quick                 # minutes: every stage and table at toy sizes
+    prefflow-bench --preset=paper                 # the paper's protocol on the four simulated tasks
+    prefflow-bench --preset=paper --tasks=usb --stage=base   # one stage alone (its inputs are built if missing)
+    prefflow-bench --preset=paper --jobs=1        # one task after the other (default: tasks in parallel, a
+                                                  # process each with an equal share of the cores)
+
+Every stage caches its output under `--workdir` and is skipped when its inputs are unchanged; rerunning after an
+interruption resumes where it stopped.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import shlex
+import sys
+from pathlib import Path
+
+from ..experiments.bench import STAGES, run_benchmark
+from ..experiments.parallel import usable_cores
+from ..experiments.presets import PRESETS, Preset
+from ..sim.tasks import TASKS
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="prefflow-bench", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--preset", choices=sorted(PRESETS), default="quick", help="experiment size (default: quick)")
+    parser.add_argument("--workdir", type=Path, default=None,
+                        help="where every stage caches its output (default: outputs/bench/<preset>)")
+    parser.add_argument("--tasks", default=None,
+                        help=f"comma-separated tasks instead of the preset's (any of {', '.join(TASKS)})")
+    parser.add_argument("--seed", type=int, default=None,
+                        help="training seed of the base, scorers and baselines instead of the preset's "
+                             "(default workdir: outputs/bench/<preset>_seed<N>, so seeds never share stage folders)")
+    parser.add_argument("--stage", choices=STAGES, default="report",
+                        help="run the pipeline up to and including this stage (default: everything)")
+    parser.add_argument("--jobs", type=int, default=None,
+                        help="tasks built at the same time, each in its own process with an equal share of the "
+                             "cores (default: as many as there are tasks and cores). The small scorer trains about "
+                             "as fast on one thread as on two, so on 2 cores two tasks at a time finish sooner than "
+                             "one after the other; --jobs=1 builds them in turn")
+    parser.add_argument("--force", default="", help="comma-separated stage names to rebuild even if cached")
+    parser.add_argument("--docs", type=Path, default=None,
+                        help="where results.md, results.json and figures go (default: docs/paper/ for paper, "
+                             "<workdir>/docs otherwise)")
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s", force=True)
+
+    preset = PRESETS[args.preset]
+    if args.tasks:
+        unknown = set(args.tasks.split(",")) - set(TASKS)
+        if unknown:
+            parser.error(f"--tasks {sorted(unknown)}: unknown task; choose from {', '.join(TASKS)}")
+        preset = Preset(**{**preset.to_dict(), "tasks": tuple(args.tasks.split(","))})
+    run_name = preset.name
+    if args.seed is not None:
+        if args.seed < 0:
+            parser.error(f"--seed {args.seed}: a training seed is a non-negative integer")
+        preset = Preset(**{**preset.to_dict(), "training_seeds": (args.seed,)})
+        run_name = f"{preset.name}_seed{args.seed}"
+    if args.jobs is not None and args.jobs < 1:
+        parser.error(f"--jobs {args.jobs}: give at least 1")
+    jobs = min(args.jobs or usable_cores(), len(preset.tasks))
+    workdir = args.workdir or Path("outputs") / "bench" / run_name
+    force = tuple(s for s in args.force.split(",") if s)
+    command = "prefflow-bench " + " ".join(shlex.quote(a) for a in (argv if argv is not None else sys.argv[1:]))
+    docs = args.docs or (Path("docs") / run_name if preset.name == "paper" else workdir / "docs")
+    report = run_benchmark(preset, workdir, docs, stage=args.stage, jobs=jobs, force=force, command=command)
+    if report is not None:
+        print(f"results: {report}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

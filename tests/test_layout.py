@@ -1,0 +1,161 @@
+"""The package's shape: small modules, imports that point one way, a plugin that installs without the simulator,
+and a wheel that carries its cards and configs."""
+
+from __future__ import annotations
+
+import ast
+import subprocess
+import sys
+import zipfile
+from pathlib import Path
+
+import pytest
+
+PACKAGE = Path(__file__).resolve().parents[1] / "lerobot_prefflow"
+MAX_LINES = 500
+
+
+def module_name(path: Path) -> str:
+    parts = path.relative_to(PACKAGE.parent).with_suffix("").parts
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+
+def modules() -> dict[str, Path]:
+    return {module_name(p): p for p in sorted(PACKAGE.rglob("*.py"))}
+
+
+def imports_of(name: str, path: Path, known: set[str]) -> set[str]:
+    """Every project module `name` imports, at module level or inside functions (both run, sooner or later)."""
+    package = name if path.name == "__init__.py" else name.rpartition(".")[0]
+    found = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Import):
+            targets = [alias.name for alias in node.names]
+        elif isinstance(node, ast.ImportFrom):
+            if node.level:
+                base = ".".join(package.split(".")[: len(package.split(".")) - node.level + 1])
+                base = f"{base}.{node.module}" if node.module else base
+            else:
+                base = node.module or ""
+            # `from pkg import mod` imports the module `pkg.mod`; `from mod import name` imports `mod`.
+            targets = [f"{base}.{alias.name}" if f"{base}.{alias.name}" in known else base for alias in node.names]
+        else:
+            continue
+        found |= {t for t in targets if t in known and t != name}
+    return found
+
+
+def import_cycles() -> list[list[str]]:
+    """Strongly connected components of more than one module in the import graph (Tarjan)."""
+    mods = modules()
+    graph = {name: imports_of(name, path, set(mods)) for name, path in mods.items()}
+    index, low, stack, on_stack, cycles = {}, {}, [], set(), []
+
+    def visit(v: str) -> None:
+        index[v] = low[v] = len(index)
+        stack.append(v)
+        on_stack.add(v)
+        for w in graph[v]:
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in on_stack:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            component = []
+            while True:
+                w = stack.pop()
+                on_stack.discard(w)
+                component.append(w)
+                if w == v:
+                    break
+            if len(component) > 1:
+                cycles.append(sorted(component))
+
+    sys.setrecursionlimit(10_000)
+    for v in graph:
+        if v not in index:
+            visit(v)
+    return cycles
+
+
+def test_every_module_is_at_most_500_lines():
+    long = {str(p.relative_to(PACKAGE)): n for p in PACKAGE.rglob("*.py")
+            if (n := len(p.read_text().splitlines())) > MAX_LINES}
+    assert long == {}
+
+
+def test_imports_point_one_way():
+    assert import_cycles() == []
+
+
+def test_the_checker_sees_function_local_imports(tmp_path):
+    mods = {"lerobot_prefflow.a", "lerobot_prefflow.b"}
+    (tmp_path / "a.py").write_text("def f():\n    from .b import g\n")
+    assert imports_of("lerobot_prefflow.a", tmp_path / "a.py", mods) == {"lerobot_prefflow.b"}
+
+
+@pytest.mark.parametrize("module", ["lerobot_prefflow.guidance", "lerobot_prefflow.scoring"])
+def test_guidance_depends_on_protocols_not_on_the_concrete_scorer_or_base(module):
+    mods = modules()
+    assert {"lerobot_prefflow.scorer", "lerobot_prefflow.backbones.pi05"}.isdisjoint(
+        imports_of(module, mods[module], set(mods)))
+
+
+def test_the_policy_plugin_runs_without_the_simulator_or_plots(base_dir, tmp_path):
+    """What a robot user installs: LeRobot's discovery import, a prefflow policy on its base, its processors and
+    `prefflow-pairs --help`, with MuJoCo and matplotlib unimportable."""
+    script = f"""
+import sys
+for blocked in ("mujoco", "matplotlib"):
+    sys.modules[blocked] = None  # `import mujoco` now raises ImportError
+import torch
+from lerobot.configs import FeatureType, PolicyFeature
+from lerobot.utils.import_utils import register_third_party_plugins
+register_third_party_plugins()
+from lerobot_prefflow.policies.prefflow.configuration_prefflow import PrefflowConfig
+from lerobot_prefflow.policies.prefflow.modeling_prefflow import PrefflowPolicy
+from lerobot_prefflow.policies.prefflow.processor_prefflow import make_prefflow_pre_post_processors
+config = PrefflowConfig(base_path={str(base_dir)!r}, device="cpu", push_to_hub=False,
+                        output_features={{"action": PolicyFeature(FeatureType.ACTION, (4,))}})
+policy = PrefflowPolicy(config)
+make_prefflow_pre_post_processors(config)
+from lerobot_prefflow.scripts import prefflow_pairs
+try:
+    prefflow_pairs.parse_args(["--help"])
+except SystemExit:
+    pass
+print("scorer parameters:", sum(p.numel() for p in policy.scorer.parameters()))
+"""
+    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "scorer parameters:" in proc.stdout and "--takeovers.repo_id" in proc.stdout
+
+
+def test_the_simulator_without_mujoco_says_which_extra_to_install():
+    script = """
+import sys
+sys.modules["mujoco"] = None
+from lerobot_prefflow.sim.recording import make_env
+make_env("usb")
+"""
+    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300)
+    assert proc.returncode != 0
+    assert "pip install 'lerobot_policy_prefflow[sim]'" in proc.stderr
+
+
+def test_the_wheel_carries_cards_configs_and_entry_points(tmp_path):
+    root = PACKAGE.parent
+    proc = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q",
+                           "-w", str(tmp_path), str(root)], capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    (wheel,) = tmp_path.glob("lerobot_policy_prefflow-*.whl")
+    names = set(zipfile.ZipFile(wheel).namelist())
+    shipped = {p.relative_to(root).as_posix() for folder in ("hub_cards", "configs")
+               for p in (PACKAGE / folder).rglob("*") if p.is_file()}
+    assert shipped and shipped <= names
+    assert "lerobot_prefflow/py.typed" in names and "lerobot_policy_prefflow/__init__.py" in names
+    (entry_points,) = [n for n in names if n.endswith("entry_points.txt")]
+    text = zipfile.ZipFile(wheel).read(entry_points).decode()
+    for script in ("prefflow-pairs", "prefflow-push", "prefflow-sim", "prefflow-bench"):
+        assert f"{script} = lerobot_prefflow.scripts." in text
