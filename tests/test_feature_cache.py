@@ -44,7 +44,7 @@ def test_float32_cache_reproduces_losses_and_gradients(base_dir, dataset, proces
     logs_a, grads_a = _losses_and_grads(plain, batch)
     logs_b, grads_b = _losses_and_grads(cached, batch)
     assert cached.backbone.prefix_encodes == encodes  # the cached step never ran the base
-    for key in ("loss", "loss_pref", "loss_cap", "loss_zero", "grad_norm_pairs", "grad_norm_anchors"):
+    for key in ("loss", "loss_pref", "loss_cap", "loss_zero", "grad_norm_pairs", "grad_norm_anchors_noisy"):
         assert logs_b[key] == pytest.approx(logs_a[key], rel=1e-5, abs=1e-7)
     for name, grad in grads_a.items():
         torch.testing.assert_close(grads_b[name], grad, rtol=1e-4, atol=1e-7)

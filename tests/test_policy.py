@@ -48,7 +48,7 @@ def test_only_the_scorer_trains_and_the_base_stays_frozen(base_dir, processors):
     # human = robot + 0.5 in every pair: the scorer must learn to rank them.
     assert losses[-1] < losses[0] < 0.75
     assert logs["pair_accuracy"] == 1.0
-    assert {"loss", "loss_pref", "loss_cap", "loss_zero", "grad_norm_pairs", "grad_norm_anchors"} <= logs.keys()
+    assert {"loss", "loss_pref", "loss_cap", "loss_zero", "grad_norm_pairs", "grad_norm_anchors_noisy"} <= logs.keys()
 
 
 def test_forward_reports_counts_and_skips_empty_terms(policy, processors):
