@@ -43,7 +43,7 @@ def main() -> None:
     from lerobot.policies.pi05.modeling_pi05 import PI05Policy
 
     from lerobot_prefflow.backbones.pi05 import PI05Backbone
-    from lerobot_prefflow.guidance import rerank_chunks, sample_guided_chunk
+    from lerobot_prefflow.guidance import Guidance, rerank_chunks, sample_guided_chunk
     from lerobot_prefflow.scorer import PreferenceScorer
 
     torch.manual_seed(0)
@@ -79,7 +79,7 @@ def main() -> None:
 
     def chunk(lam: float):
         with torch.inference_mode():
-            sample_guided_chunk(backbone, backbone.encode(batch), scorer, lam, 10)
+            sample_guided_chunk(backbone, backbone.encode(batch), scorer, Guidance(lam, 10))
 
     def rerank():
         with torch.inference_mode():
@@ -101,7 +101,7 @@ def main() -> None:
 
         def big_chunk():
             with torch.inference_mode():
-                sample_guided_chunk(backbone, backbone.encode(big), scorer, 0.0, 10)
+                sample_guided_chunk(backbone, backbone.encode(big), scorer, Guidance(0.0, 10))
 
         big_ms = timeit_interleaved({"big": big_chunk}, args.repeats, warmup, clock=clock)["big"]["median_ms"]
         res[f"base_batch{args.scaling_batch}_ms"] = big_ms

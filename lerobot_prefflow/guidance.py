@@ -1,18 +1,22 @@
 """Preference-guided flow sampling: QGF's update with the preference gradient (paper Eq. "guided-sampler").
 
-In pi05's convention t runs from 1 (noise) to 0 (action), x_t = t·noise + (1 − t)·a and dt = −1/T, so:
+In pi05's convention t runs from 1 (noise) to 0 (action), x_t = t·noise + (1 − t)·a and dt = −1/T, so at flow
+step i (t = t_i = 1 − i/T):
 
-    â0  = x_t − t·v                      one-Euler-step estimate of the clean chunk
-    v'  = v − λ·∇_a F(s, â0[:, :K, :A])  minus, because dt < 0 moves x along −v
+    â0  = x_t − t·v                           one-Euler-step estimate of the clean chunk
+    v'  = v − λ·w_i·∇_a F(s, â0[:, :K, :A])    minus, because dt < 0 moves x along −v
 
-v is treated as a constant (no gradient through the frozen velocity field: QGF's identity-Jacobian choice); only
-the first K steps and the real action dims receive guidance; λ = 0 returns v untouched, so the sampler is then
-bit-identical to pi05's. The loop itself is LeRobot's `euler_integrate`; this module only supplies its `denoise_fn`.
+w_i comes from the schedule (`guidance_schedule.py`; the paper's is w_i = 1). v is treated as a constant (no
+gradient through the frozen velocity field: QGF's identity-Jacobian choice) unless `Guidance.through_velocity`
+asks for the gradient of F(â0(x_t)) w.r.t. x_t through v (DPS-style; the step then covers every chunk step).
+Only the real action dims receive guidance, and by default only the first K steps; λ = 0 (or w_i = 0) returns v
+untouched, so the sampler is then bit-identical to pi05's. The loop itself is LeRobot's `euler_integrate`; this
+module only supplies its `denoise_fn`, plus the `posthoc` step on the finished chunk.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import torch
@@ -21,7 +25,25 @@ from torch import Tensor
 from lerobot.policies.common.flow_matching import euler_integrate
 
 from .backbones.protocol import EncodedObservation, FlowBackbone
+from .guidance_schedule import GuidanceSchedule, step_index
 from .scoring import KeysValues, Scorer, score_and_gradient
+
+
+@dataclass(frozen=True)
+class Guidance:
+    """How a chunk is guided (the policy builds it from `PrefflowConfig`'s fields of the same meaning)."""
+
+    weight: float  # λ ≥ 0
+    scored_steps: int  # K
+    schedule: GuidanceSchedule = field(default_factory=GuidanceSchedule)
+    max_norm: float | None = None  # cap on each sample's ‖λ·w_i·∇F‖ per flow step
+    normalize: bool = False  # follow ∇F/‖∇F‖: λ is then the step's length in normalised action units
+    dims: tuple[int, ...] | None = None  # the guided real action dims (None: all)
+    through_velocity: bool = False  # ∇ of F(â0(x_t)) w.r.t. x_t through the frozen velocity field (DPS)
+
+    @property
+    def active(self) -> bool:
+        return self.weight != 0.0
 
 
 @dataclass
@@ -52,33 +74,43 @@ def preference_gradient(
     return grads
 
 
+def guidance_step(grads: Tensor, weight: float | Tensor, max_norm: float | Tensor | None = None,
+                  normalize: bool = False) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """λ·∇F per sample, made safe: (normalised,) weighted, non-finite samples zeroed, then capped.
+
+    `weight` is a scalar or one weight per action dim (the last axis of `grads`). Returns the step (shape of
+    `grads`), ‖∇F‖ per sample (NaN where not finite) and the finite and clipped flags, (B,) each.
+    """
+    norms = grads.flatten(1).norm(dim=1)
+    direction = grads / norms.clamp_min(1e-12)[:, None, None] if normalize else grads
+    step = weight * direction
+    finite = torch.isfinite(step).flatten(1).all(dim=1)
+    step = torch.where(finite[:, None, None], step, torch.zeros_like(step))
+    clipped = torch.zeros_like(finite)
+    if max_norm is not None:
+        step_norms = step.flatten(1).norm(dim=1)
+        clipped = step_norms > max_norm
+        step = step * (max_norm / step_norms.clamp_min(1e-12)).clamp(max=1.0)[:, None, None]
+    return step, torch.where(finite, norms, torch.nan), finite, clipped
+
+
 def guide_velocity(
     gradient: Callable[[Tensor], Tensor], x_t: Tensor, t: Tensor, v: Tensor, scored_steps: int, action_dim: int,
-    guidance_weight: float | Tensor, max_guidance_norm: float | Tensor | None = None,
+    guidance_weight: float | Tensor, max_guidance_norm: float | Tensor | None = None, normalize: bool = False,
 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """One flow step's guidance: v' = v − λ·∇F(â0), â0 = x_t − t·v, on the first K steps and real dims only.
 
-    `gradient(â0[:, :K, :A])` returns ∇F; v is a constant. λ is a scalar or one weight per real action dim (A,).
-    A sample whose step is not finite is left unguided; with `max_guidance_norm` each sample's step λ·∇F is scaled
-    down to at most that norm.
+    `gradient(â0[:, :K, :A])` returns ∇F; v is a constant. λ is a scalar or one weight per real action dim (A,)
+    (the schedule's w_i already in it). See `guidance_step` for the normalisation, the finite check and the cap.
 
     Returns:
         v' (B, H, padded_A), ‖∇F‖ per sample (NaN where not finite), finite (B,) and clipped (B,) flags.
     """
     k, a = scored_steps, action_dim
     clean = x_t[:, :k, :a] - t[:, None, None] * v[:, :k, :a]
-    grads = gradient(clean)
-    step = guidance_weight * grads
-    finite = torch.isfinite(step).flatten(1).all(dim=1)
-    step = torch.where(finite[:, None, None], step, torch.zeros_like(step))
-    clipped = torch.zeros_like(finite)
-    if max_guidance_norm is not None:
-        norms = step.flatten(1).norm(dim=1)
-        clipped = norms > max_guidance_norm
-        step = step * (max_guidance_norm / norms.clamp_min(1e-12)).clamp(max=1.0)[:, None, None]
+    step, grad_norms, finite, clipped = guidance_step(gradient(clean), guidance_weight, max_guidance_norm, normalize)
     guided = v.clone()
     guided[:, :k, :a] = v[:, :k, :a] - step.to(v.dtype)
-    grad_norms = torch.where(finite, grads.flatten(1).norm(dim=1), torch.nan)
     return guided, grad_norms, finite, clipped
 
 
@@ -101,98 +133,164 @@ class CompiledGuidance:
 
         score_gradient = grad(total_score)
 
-        def step(x_t, t, v, weight, max_norm, k: int, a: int, context, context_mask, *kv_flat):
+        def step(x_t, t, v, weight, max_norm, k: int, a: int, normalize: bool, context, context_mask, *kv_flat):
             return guide_velocity(lambda clean: score_gradient(clean, context, context_mask, *kv_flat),
-                                  x_t, t, v, k, a, weight, max_norm)
+                                  x_t, t, v, k, a, weight, max_norm, normalize)
 
         self._step = torch.compile(step, dynamic=False, fullgraph=True)
 
     def __call__(self, x_t: Tensor, t: Tensor, v: Tensor, scored_steps: int, action_dim: int,
                  guidance_weight: float | Tensor, max_guidance_norm: float | None, context: Tensor,
-                 context_mask: Tensor,
-                 keys_values: KeysValues | None) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+                 context_mask: Tensor, keys_values: KeysValues | None,
+                 normalize: bool = False) -> tuple[Tensor, Tensor, Tensor, Tensor]:
         kv_flat = [kv for pair in keys_values for kv in pair] if keys_values is not None else []
         with torch.inference_mode(False), torch.enable_grad():
             weight = torch.as_tensor(guidance_weight, dtype=v.dtype, device=v.device)
             # No cap is a cap at infinity: the scale is then exactly 1, so the step is unchanged.
             max_norm = torch.tensor(float("inf") if max_guidance_norm is None else max_guidance_norm,
                                     device=v.device)
-            return self._step(x_t, t, v, weight, max_norm, scored_steps, action_dim, context, context_mask,
-                              *kv_flat)
+            return self._step(x_t, t, v, weight, max_norm, scored_steps, action_dim, normalize, context,
+                              context_mask, *kv_flat)
+
+
+class ScorerView:
+    """The scorer with one chunk's state fixed: its context (and, for our scorer, attention keys/values) are
+    state-only, so they are computed once per chunk and each flow step only runs the K action queries."""
+
+    def __init__(self, scorer: Scorer, encoded: EncodedObservation):
+        self.scorer = scorer
+        with torch.inference_mode(False), torch.no_grad():
+            self.context = scorer.project_context(encoded.tokens.clone())
+            self.keys_values = scorer.precompute_keys_values(self.context)
+            self.mask = encoded.mask.clone()  # cloned here, outside inference mode, so no step has to clone it
+
+    def gradient(self, actions: Tensor) -> Tensor:
+        """∇_a F(s, a) for actions (B, K, A)."""
+        return preference_gradient(self.scorer, self.context, self.mask, actions, self.keys_values)
+
+    def gradient_through_velocity(self, backbone: FlowBackbone, encoded: EncodedObservation, x_t: Tensor,
+                                  t: Tensor, scored_steps: int) -> tuple[Tensor, Tensor]:
+        """v(x_t, t) and ∇_{x_t} F(x_t − t·v(x_t, t)) on the real dims, (B, H, A): autograd through the frozen
+        velocity field (its parameters stay frozen; only x_t is differentiated)."""
+        k, a = scored_steps, backbone.action_dim
+        with torch.inference_mode(False), torch.enable_grad():
+            x = x_t.detach().clone().requires_grad_(True)
+            t = t.detach().clone()
+            v = backbone.velocity(encoded, x, t)
+            clean = x[:, :k, :a] - t[:, None, None] * v[:, :k, :a]
+            score = self.scorer(self.context, self.mask, clean, keys_values=self.keys_values).sum()
+            (grads,) = torch.autograd.grad(score, x)
+        return v.detach(), grads[:, :, :a]
+
+
+def _record(stats: GuidanceStats | None, grad_norms: Tensor, finite: Tensor, clipped: Tensor, capped: bool) -> None:
+    if stats is None:
+        return
+    stats.non_finite_steps += int((~finite).sum())
+    if capped:
+        stats.clipped_steps += int(clipped.sum())
+    stats.grad_norms.append(grad_norms.detach().cpu())
+
+
+def _dims_weight(value: float, guidance: Guidance, action_dim: int, device) -> float | Tensor:
+    """A weight as a scalar, or as a per-dim vector (0 off `guidance.dims`) when only some dims are guided."""
+    if value == 0.0 or guidance.dims is None:
+        return value
+    weight = torch.zeros(action_dim, device=device)
+    weight[list(guidance.dims)] = value
+    return weight
 
 
 def make_guided_denoise_fn(
     backbone: FlowBackbone,
     encoded: EncodedObservation,
     scorer: Scorer,
-    guidance_weight: float,
-    scored_steps: int,
-    max_guidance_norm: float | None = None,
+    guidance: Guidance,
+    num_steps: int,
     stats: GuidanceStats | None = None,
     compiled: CompiledGuidance | None = None,
-    guided_dims: Sequence[int] | None = None,
+    view: ScorerView | None = None,
 ) -> Callable[[Tensor, Tensor], Tensor]:
-    """The `denoise_fn(x_t, t) → v'` that `euler_integrate` calls once per flow step.
+    """The `denoise_fn(x_t, t) → v'` that `euler_integrate` calls once per flow step of a `num_steps` sampler.
 
-    `compiled` (a `CompiledGuidance` of this scorer) runs each step's guidance as one compiled graph.
-    `guided_dims` (real action dims) restricts guidance to those dims; the others follow the base.
+    Steps whose weight λ·w_i is 0 return the base's v untouched (and record NaN in `stats`). `compiled` (a
+    `CompiledGuidance` of this scorer) runs each clean-estimate step as one compiled graph.
     """
-    if guidance_weight == 0.0:
-        return lambda x_t, t: backbone.velocity(encoded, x_t, t)
+    plain = lambda x_t, t: backbone.velocity(encoded, x_t, t)  # noqa: E731
+    device = encoded.tokens.device
+    weights = [_dims_weight(guidance.weight * w, guidance, backbone.action_dim, device)
+               for w in guidance.schedule.weights(num_steps)]
+    if not any(isinstance(w, Tensor) or w != 0.0 for w in weights):
+        return plain  # λ = 0, or a schedule without flow steps (posthoc): pi05's own sampler, bit for bit
 
-    k, a = scored_steps, backbone.action_dim
-    weight: float | Tensor = guidance_weight
-    if guided_dims is not None:
-        weight = torch.zeros(a, device=encoded.tokens.device)
-        weight[list(guided_dims)] = guidance_weight
-    # The scorer's view of the state does not change across flow steps: project it (and, for our scorer, its
-    # attention keys/values) once per chunk; each flow step then only runs the K action queries.
-    with torch.inference_mode(False), torch.no_grad():
-        context = scorer.project_context(encoded.tokens.clone())
-        keys_values = scorer.precompute_keys_values(context)
-        mask = encoded.mask.clone()  # cloned here, outside inference mode, so no flow step has to clone it
+    k, a = guidance.scored_steps, backbone.action_dim
+    view = view or ScorerView(scorer, encoded)
+    capped = guidance.max_norm is not None
 
     def guided_velocity(x_t: Tensor, t: Tensor) -> Tensor:
-        v = backbone.velocity(encoded, x_t, t)  # (B, H, padded_A), frozen
-        if compiled is not None:
-            guided, grad_norms, finite, clipped = compiled(x_t, t, v, k, a, weight, max_guidance_norm, context, mask,
-                                                           keys_values)
+        weight = weights[step_index(float(t.flatten()[0]), num_steps)]
+        if not isinstance(weight, Tensor) and weight == 0.0:
+            if stats is not None:
+                stats.grad_norms.append(torch.full((x_t.shape[0],), torch.nan))
+            return plain(x_t, t)
+        if guidance.through_velocity:
+            v, grads = view.gradient_through_velocity(backbone, encoded, x_t, t, k)
+            step, grad_norms, finite, clipped = guidance_step(grads, weight, guidance.max_norm, guidance.normalize)
+            guided = v.clone()
+            guided[:, :, :a] = v[:, :, :a] - step.to(v.dtype)
         else:
-            guided, grad_norms, finite, clipped = guide_velocity(
-                lambda clean: preference_gradient(scorer, context, mask, clean, keys_values),
-                x_t, t, v, k, a, weight, max_guidance_norm,
-            )
-        if stats is not None:
-            stats.non_finite_steps += int((~finite).sum())
-            if max_guidance_norm is not None:
-                stats.clipped_steps += int(clipped.sum())
-            stats.grad_norms.append(grad_norms.detach().cpu())
+            v = plain(x_t, t)  # (B, H, padded_A), frozen
+            if compiled is not None:
+                guided, grad_norms, finite, clipped = compiled(x_t, t, v, k, a, weight, guidance.max_norm,
+                                                               view.context, view.mask, view.keys_values,
+                                                               guidance.normalize)
+            else:
+                guided, grad_norms, finite, clipped = guide_velocity(view.gradient, x_t, t, v, k, a, weight,
+                                                                     guidance.max_norm, guidance.normalize)
+        _record(stats, grad_norms, finite, clipped, capped)
         return guided
 
     return guided_velocity
+
+
+def posthoc_step(view: ScorerView, chunk: Tensor, guidance: Guidance, action_dim: int,
+                 stats: GuidanceStats | None = None) -> Tensor:
+    """The finished chunk moved once along the preference gradient: a ← a + λ·∇F(a) on its first K steps.
+
+    This is what one-flow-step guidance amounts to (at T = 1, â0 + λ·∇F(â0)), as a step of its own after any
+    sampler. The sign is +: here the action itself moves, not the velocity of a flow running toward t = 0.
+    """
+    k = guidance.scored_steps
+    weight = _dims_weight(guidance.weight, guidance, action_dim, chunk.device)
+    step, grad_norms, finite, clipped = guidance_step(view.gradient(chunk[:, :k, :action_dim]), weight,
+                                                      guidance.max_norm, guidance.normalize)
+    _record(stats, grad_norms, finite, clipped, guidance.max_norm is not None)
+    moved = chunk.clone()
+    moved[:, :k, :action_dim] = chunk[:, :k, :action_dim] + step.to(chunk.dtype)
+    return moved
 
 
 def sample_guided_chunk(
     backbone: FlowBackbone,
     encoded: EncodedObservation,
     scorer: Scorer,
-    guidance_weight: float,
-    scored_steps: int,
+    guidance: Guidance,
     noise: Tensor | None = None,
     num_steps: int | None = None,
-    max_guidance_norm: float | None = None,
     stats: GuidanceStats | None = None,
     compiled: CompiledGuidance | None = None,
-    guided_dims: Sequence[int] | None = None,
 ) -> Tensor:
     """Sample one chunk per observation, (B, H, padded_A), in normalised action coordinates."""
+    num_steps = num_steps or backbone.num_inference_steps
     if noise is None:
         noise = backbone.sample_noise(encoded.batch_size, encoded.tokens.device)
-    denoise_fn = make_guided_denoise_fn(
-        backbone, encoded, scorer, guidance_weight, scored_steps, max_guidance_norm, stats, compiled, guided_dims
-    )
+    view = ScorerView(scorer, encoded) if guidance.active else None
+    denoise_fn = make_guided_denoise_fn(backbone, encoded, scorer, guidance, num_steps, stats, compiled, view)
     with torch.no_grad():
-        return euler_integrate(denoise_fn, noise, num_steps or backbone.num_inference_steps)
+        chunk = euler_integrate(denoise_fn, noise, num_steps)
+    if guidance.active and guidance.schedule.posthoc:
+        chunk = posthoc_step(view, chunk, guidance, backbone.action_dim, stats)
+    return chunk
 
 
 def rerank_chunks(

@@ -7,7 +7,13 @@ import torch
 from torch import nn
 
 from lerobot_prefflow.backbones.pi05 import PI05Backbone
-from lerobot_prefflow.guidance import GuidanceStats, make_guided_denoise_fn, preference_gradient, sample_guided_chunk
+from lerobot_prefflow.guidance import (
+    Guidance,
+    GuidanceStats,
+    make_guided_denoise_fn,
+    preference_gradient,
+    sample_guided_chunk,
+)
 
 
 class TargetScorer(nn.Module):
@@ -52,8 +58,8 @@ def test_guidance_moves_samples_towards_the_scorer_optimum(policy, batch):
     encoded = backbone.encode(batch)
     target = torch.full((1, 10, 4), 0.7)
     noise = torch.randn(4, 50, 32, generator=torch.Generator().manual_seed(0))
-    plain = sample_guided_chunk(backbone, encoded, TargetScorer(target), 0.0, 10, noise=noise.clone())
-    guided = sample_guided_chunk(backbone, encoded, TargetScorer(target), 20.0, 10, noise=noise.clone())
+    plain = sample_guided_chunk(backbone, encoded, TargetScorer(target), Guidance(0.0, 10), noise=noise.clone())
+    guided = sample_guided_chunk(backbone, encoded, TargetScorer(target), Guidance(20.0, 10), noise=noise.clone())
     err_plain = (plain[:, :10, :4] - target).square().mean()
     err_guided = (guided[:, :10, :4] - target).square().mean()
     assert err_guided < 0.5 * err_plain
@@ -65,7 +71,7 @@ def test_only_first_k_steps_and_real_dims_are_guided(policy, batch):
     x_t = torch.randn(4, 50, 32)
     t = torch.full((4,), 0.6)
     base_v = backbone.velocity(encoded, x_t, t)
-    guided_fn = make_guided_denoise_fn(backbone, encoded, TargetScorer(torch.ones(1, 10, 4)), 1.0, 10)
+    guided_fn = make_guided_denoise_fn(backbone, encoded, TargetScorer(torch.ones(1, 10, 4)), Guidance(1.0, 10), 10)
     delta = guided_fn(x_t, t) - base_v
     assert delta[:, :10, :4].abs().min() > 0
     assert torch.equal(delta[:, 10:], torch.zeros_like(delta[:, 10:]))
@@ -91,9 +97,9 @@ def test_non_finite_gradient_leaves_the_step_unguided_and_is_counted(policy, bat
     noise = torch.randn(4, 50, 32, generator=torch.Generator().manual_seed(0))
     stats = GuidanceStats()
     target = torch.full((1, 10, 4), 0.7)
-    out = sample_guided_chunk(backbone, encoded, NaNScorer(target), 0.5, 10, noise=noise.clone(), stats=stats)
-    plain = sample_guided_chunk(backbone, encoded, TargetScorer(target), 0.0, 10, noise=noise.clone())
-    guided = sample_guided_chunk(backbone, encoded, TargetScorer(target), 0.5, 10, noise=noise.clone())
+    out = sample_guided_chunk(backbone, encoded, NaNScorer(target), Guidance(0.5, 10), noise=noise.clone(), stats=stats)
+    plain = sample_guided_chunk(backbone, encoded, TargetScorer(target), Guidance(0.0, 10), noise=noise.clone())
+    guided = sample_guided_chunk(backbone, encoded, TargetScorer(target), Guidance(0.5, 10), noise=noise.clone())
     assert torch.isfinite(out).all()
     assert stats.non_finite_steps == backbone.num_inference_steps  # sample 0 at every step
     assert torch.allclose(out[0], plain[0], atol=1e-6)  # sample 0 left unguided
@@ -105,8 +111,8 @@ def test_guidance_norm_cap(policy, batch):
     encoded = backbone.encode(batch)
     x_t, t = torch.randn(4, 50, 32), torch.full((4,), 0.5)
     stats = GuidanceStats()
-    fn = make_guided_denoise_fn(backbone, encoded, TargetScorer(torch.ones(1, 10, 4), 100.0), 1.0, 10,
-                                max_guidance_norm=0.1, stats=stats)
+    fn = make_guided_denoise_fn(backbone, encoded, TargetScorer(torch.ones(1, 10, 4), 100.0),
+                                Guidance(1.0, 10, max_norm=0.1), 10, stats=stats)
     delta = fn(x_t, t) - backbone.velocity(encoded, x_t, t)
     assert delta.flatten(1).norm(dim=1).max().item() == pytest.approx(0.1, rel=1e-4)
     assert stats.clipped_steps == 4
@@ -201,8 +207,8 @@ def test_guided_dims_leave_the_other_dims_to_the_base(policy, batch):
     x_t, t = torch.randn(4, 50, 32), torch.full((4,), 0.6)
     base_v = backbone.velocity(encoded, x_t, t)
     scorer = TargetScorer(torch.ones(1, 10, 4))
-    all_dims = make_guided_denoise_fn(backbone, encoded, scorer, 1.0, 10)(x_t, t)
-    some = make_guided_denoise_fn(backbone, encoded, scorer, 1.0, 10, guided_dims=[0, 3])(x_t, t)
+    all_dims = make_guided_denoise_fn(backbone, encoded, scorer, Guidance(1.0, 10), 10)(x_t, t)
+    some = make_guided_denoise_fn(backbone, encoded, scorer, Guidance(1.0, 10, dims=(0, 3)), 10)(x_t, t)
     assert torch.equal(some[:, :, [1, 2]], base_v[:, :, [1, 2]])
     assert torch.allclose(some[:, :, [0, 3]], all_dims[:, :, [0, 3]], atol=1e-6)
 

@@ -11,9 +11,12 @@ from lerobot.configs import NormalizationMode, PreTrainedConfig
 from lerobot.optim import AdamWConfig, CosineDecayWithWarmupSchedulerConfig
 
 from ...backbones.protocol import FEATURE_SOURCES, FeatureSource
+from ...guidance_schedule import SCHEDULES, GuidanceSchedule
 
 InferenceMode = Literal["guided", "rerank", "base"]
 Objective = Literal["preference", "outcome"]
+GuidanceScheduleKind = Literal["constant", "ramp", "last", "custom", "posthoc"]
+GuidanceGradient = Literal["clean_estimate", "through_velocity"]
 
 
 @PreTrainedConfig.register_subclass("prefflow")
@@ -54,6 +57,18 @@ class PrefflowConfig(PreTrainedConfig):
     # --- Sampling --------------------------------------------------------------------------------------------
     inference_mode: InferenceMode = "guided"
     guidance_weight: float = 1.0  # λ; 0 reproduces the base exactly
+    # How λ is spread over the flow steps (lerobot_prefflow/guidance_schedule.py): "constant" (the paper's, every
+    # step), "ramp" (λ·(i+1)/T, growing toward the clean end), "last" (only the last `guidance_last_steps`),
+    # "custom" (`guidance_step_weights`, one multiplier per flow step) or "posthoc" (no guidance during the flow;
+    # one step a ← a + λ∇F(a) on the finished chunk).
+    guidance_schedule: GuidanceScheduleKind = "constant"
+    guidance_last_steps: int = 1
+    guidance_step_weights: list[float] | None = None
+    # Follow ∇F/‖∇F‖ instead of ∇F, so that λ is a step length in normalised action units whatever ‖∇F‖ is.
+    normalize_guidance: bool = False
+    # "clean_estimate": ∇F at â0 with v held constant (QGF, the paper). "through_velocity": ∇ of F(â0(x_t)) w.r.t.
+    # x_t through the frozen velocity field (DPS-style; a backward pass through the action expert per step).
+    guidance_gradient: GuidanceGradient = "clean_estimate"
     max_guidance_norm: float | None = None  # optional cap on ‖λ∇F‖ per flow step
     # Only these action dims (indices into the base's real action vector) are guided; null: all of them. For
     # example, leave a gripper dim to the base, or probe which dims a scorer's guidance helps.
@@ -130,10 +145,30 @@ class PrefflowConfig(PreTrainedConfig):
                                              or min(self.guided_dims) < 0):
             raise ValueError(f"prefflow: `guided_dims` must list distinct action dims ≥ 0 (or be null for all), got "
                              f"{self.guided_dims}.")
+        schedule = self.guidance_schedule_spec()  # raises on an unknown schedule or bad weights
+        if self.num_inference_steps is not None:
+            schedule.check(self.num_inference_steps)
+        if self.guidance_gradient not in ("clean_estimate", "through_velocity"):
+            raise ValueError("prefflow: `guidance_gradient` must be 'clean_estimate' or 'through_velocity', got "
+                             f"{self.guidance_gradient!r}.")
+        if self.guidance_gradient == "through_velocity" and self.compile_guidance:
+            raise ValueError("prefflow: `compile_guidance` compiles the clean-estimate step only; use it with "
+                             "`guidance_gradient=clean_estimate`, or set `compile_guidance=false`.")
         if self.max_guidance_norm is not None and self.max_guidance_norm <= 0:
             raise ValueError(f"prefflow: `max_guidance_norm` must be > 0 or null, got {self.max_guidance_norm}.")
         if self.num_inference_steps is not None and self.num_inference_steps <= 0:
             raise ValueError(f"prefflow: `num_inference_steps` must be > 0 or null, got {self.num_inference_steps}.")
+
+    def guidance_schedule_spec(self) -> GuidanceSchedule:
+        """The schedule these fields describe (validated: an unknown kind names the valid ones)."""
+        if self.guidance_schedule not in SCHEDULES:
+            raise ValueError(f"prefflow: unknown `guidance_schedule` {self.guidance_schedule!r}; choose one of "
+                             f"{', '.join(SCHEDULES)}.")
+        weights = tuple(self.guidance_step_weights) if self.guidance_step_weights is not None else None
+        try:
+            return GuidanceSchedule(self.guidance_schedule, self.guidance_last_steps, weights)
+        except ValueError as err:
+            raise ValueError(f"prefflow: {err}") from err
 
     def validate_features(self) -> None:
         if not self.base_path:

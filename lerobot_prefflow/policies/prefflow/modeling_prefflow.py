@@ -41,7 +41,7 @@ from ...data.schema import (
     check_pairs_features,
 )
 from ...feature_cache import stop_decoding_videos
-from ...guidance import CompiledGuidance, GuidanceStats, rerank_chunks, sample_guided_chunk
+from ...guidance import CompiledGuidance, Guidance, GuidanceStats, rerank_chunks, sample_guided_chunk
 from ...losses import (
     bradley_terry_loss,
     gradient_cap_loss,
@@ -125,6 +125,12 @@ class PrefflowPolicy(PrefflowHubMixin, PreTrainedPolicy):
             )
         if dataset_meta is not None:
             check_pairs_features(dataset_meta.features, k, action_dim)
+        steps = config.num_inference_steps or self.backbone.num_inference_steps
+        try:
+            config.guidance_schedule_spec().check(steps)
+        except ValueError as err:
+            raise ValueError(f"prefflow: {err} (the base samples with {self.backbone.num_inference_steps} steps)") \
+                from err
         if config.guided_dims is not None and max(config.guided_dims) >= action_dim:
             raise ValueError(f"prefflow: `guided_dims` {config.guided_dims} names dims the base does not have: its "
                              f"actions have {action_dim} dims (0 … {action_dim - 1}).")
@@ -354,17 +360,24 @@ class PrefflowPolicy(PrefflowHubMixin, PreTrainedPolicy):
             chunk = euler_integrate(lambda x_t, t: self.backbone.velocity(encoded, x_t, t), noise, steps)
         else:
             self.last_guidance_stats = GuidanceStats()
-            chunk = sample_guided_chunk(
-                self.backbone, encoded, self.scorer, cfg.guidance_weight, cfg.scored_steps, noise=noise,
-                num_steps=steps, max_guidance_norm=cfg.max_guidance_norm, stats=self.last_guidance_stats,
-                compiled=self._compiled_guidance(), guided_dims=cfg.guided_dims,
-            )
+            chunk = sample_guided_chunk(self.backbone, encoded, self.scorer, self.guidance(), noise=noise,
+                                        num_steps=steps, stats=self.last_guidance_stats,
+                                        compiled=self._compiled_guidance())
             if self._guidance_log is not None:
                 self._guidance_log.append(self.last_guidance_stats)
             if self.last_guidance_stats.non_finite_steps:
                 logger.warning("prefflow: %d flow steps had a non-finite ∇F and were left unguided.",
                                self.last_guidance_stats.non_finite_steps)
         return chunk[:, :, : self.backbone.action_dim]
+
+    def guidance(self) -> Guidance:
+        """How `predict_action_chunk` guides, from the config (`guidance_weight`, `guidance_schedule`, …)."""
+        cfg = self.config
+        return Guidance(weight=cfg.guidance_weight, scored_steps=cfg.scored_steps,
+                        schedule=cfg.guidance_schedule_spec(), max_norm=cfg.max_guidance_norm,
+                        normalize=cfg.normalize_guidance,
+                        dims=tuple(cfg.guided_dims) if cfg.guided_dims is not None else None,
+                        through_velocity=cfg.guidance_gradient == "through_velocity")
 
     def record_guidance_stats(self) -> list[GuidanceStats]:
         """From now on keep every guided chunk's `GuidanceStats` (‖∇F‖ per flow step, non-finite and capped steps)
