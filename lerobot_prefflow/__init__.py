@@ -5,7 +5,9 @@ Importing this package registers with LeRobot:
 
 - policy `prefflow` (a frozen pi05 + a trainable scorer) and its processors,
 - policy `pi05_small` (LeRobot's pi05 at laptop size, for tests and the simulated benchmark),
-- env `prefflow_insertion` (the simulated precision-insertion tasks), when its module is present.
+- env `prefflow_insertion` (the simulated precision-insertion tasks), when its module is present,
+- robot `prefflow_sim` (that env as a LeRobot robot) and teleoperator `prefflow_scripted` (the scripted human),
+  for lerobot-record / lerobot-rollout in simulation. Their config modules import no MuJoCo.
 """
 
 import importlib.util
@@ -17,6 +19,9 @@ from .policies.prefflow import processor_prefflow as _prefflow_processors  # noq
 
 if importlib.util.find_spec("lerobot_prefflow.sim.configuration") is not None:
     from .sim import configuration as _sim_configuration  # noqa: F401  (registers the env type)
+if importlib.util.find_spec("lerobot_prefflow.sim.config_robot") is not None:
+    from .sim import config_robot as _sim_robot  # noqa: F401  (registers --robot.type=prefflow_sim)
+    from .sim import config_teleop as _sim_teleop  # noqa: F401  (registers --teleop.type=prefflow_scripted)
 
 __all__ = ["PI05SmallConfig", "PrefflowConfig"]
 __version__ = "0.1.0"

@@ -1,0 +1,136 @@
+"""``PrefflowSimRobot``: the MuJoCo insertion env as a LeRobot ``Robot`` (``--robot.type=prefflow_sim``).
+
+Features (named so that ``lerobot-rollout`` keeps all of them; its ``build_rollout_context`` keeps only camera
+tuples and ``float`` features whose names end in ``.pos`` / ``.vel``, ``lerobot/rollout/context.py``):
+
+- observation: ``x.pos y.pos z.pos yaw.pos`` (peg-tip pose, m / rad) and ``x.vel y.vel z.vel`` (tip velocity,
+  m/s), all in the port detector's frame like the env's ``agent_pos[:7]``, plus one ``(H, W, 3)`` uint8 image per
+  camera (``wrist``, ``front``, ``side`` → ``observation.images.<name>`` in a dataset). LeRobot groups the
+  scalars, in this order, into a 7-dim ``observation.state``.
+- action: ``x.pos y.pos z.pos yaw.pos``, the absolute tip target in the detector frame (the env's action).
+- The env's wrist force (``agent_pos[7:]``) is **not** exposed: no name for a force ends in ``.pos``/``.vel``
+  honestly, and a feature that ``lerobot-record`` keeps but ``lerobot-rollout`` drops would give demos a 10-dim
+  state and takeovers a 7-dim one, which no base can read both of. So datasets recorded through LeRobot have a
+  7-dim state, the ``prefflow-sim`` ones a 10-dim state; a base trained on one cannot be deployed on the other.
+
+Contract:
+
+- MuJoCo is imported and the env built on :meth:`connect`, never on import (LeRobot's plugin discovery imports
+  the config module in every ``lerobot-*`` command).
+- One tick = ``get_observation()`` then ``send_action()``. ``get_observation`` first lets the session start the
+  next episode when it is due (the robot resets itself; see :mod:`lerobot_prefflow.sim.session` for when), then
+  returns the state *before* the tick's action. ``send_action`` runs one control step (1/30 s of simulated time)
+  and returns the target the env applied (after its per-step rate limit and workspace clip). LeRobot records the
+  action it sent, not this return value; the two differ only when a command outruns the rate limit.
+- LeRobot's fps must be 30 (``--fps`` / ``--dataset.fps``): simulated time is counted in control steps, and a
+  dataset recorded at another rate would mislabel every timestamp.
+"""
+
+from __future__ import annotations
+
+import logging
+from functools import cached_property
+
+import numpy as np
+
+from lerobot.robots.robot import Robot
+from lerobot.utils.errors import DeviceAlreadyConnectedError, DeviceNotConnectedError
+
+from lerobot_prefflow.sim.config_robot import PrefflowSimRobotConfig
+from lerobot_prefflow.sim.seeds import SEED_BASES
+from lerobot_prefflow.sim.session import SimSession, get_session, release_session
+
+logger = logging.getLogger(__name__)
+
+STATE_KEYS = ("x.pos", "y.pos", "z.pos", "yaw.pos", "x.vel", "y.vel", "z.vel")  # = agent_pos[:7]
+ACTION_KEYS = ("x.pos", "y.pos", "z.pos", "yaw.pos")
+
+
+class PrefflowSimRobot(Robot):
+    config_class = PrefflowSimRobotConfig
+    name = "prefflow_sim"
+
+    def __init__(self, config: PrefflowSimRobotConfig):
+        super().__init__(config)
+        self.config = config
+        self.session: SimSession | None = None
+        # LeRobot only counts a robot's cameras (image-writer threads); the images come from the env's renderer.
+        self.cameras = {name: (config.image_size, config.image_size, 3) for name in config.camera_names}
+
+    # --------------------------------------------------------------- features
+    @cached_property
+    def observation_features(self) -> dict:
+        feats: dict = {key: float for key in STATE_KEYS}
+        feats.update(self.cameras)
+        return feats
+
+    @cached_property
+    def action_features(self) -> dict:
+        return {key: float for key in ACTION_KEYS}
+
+    # ------------------------------------------------------------- connection
+    @property
+    def is_connected(self) -> bool:
+        return self.session is not None and self.session.attached
+
+    @property
+    def is_calibrated(self) -> bool:
+        return True
+
+    def calibrate(self) -> None:  # a simulation needs none
+        pass
+
+    def configure(self) -> None:
+        pass
+
+    def connect(self, calibrate: bool = True) -> None:
+        if self.is_connected:
+            raise DeviceAlreadyConnectedError(f"{self} is already connected")
+        try:
+            from lerobot_prefflow.sim.env import PrefFlowInsertionEnv  # imports MuJoCo: only now
+        except ImportError as err:
+            raise ImportError(f"{self}: the simulated robot needs MuJoCo ({err}); install lerobot_policy_prefflow's "
+                              "dependencies (`pip install mujoco>=3.3`).") from err
+        cfg = self.config
+        env = PrefFlowInsertionEnv(task=cfg.task, split=cfg.split, image_size=cfg.image_size,
+                                   cameras=tuple(cfg.camera_names))
+        base = SEED_BASES[cfg.seeds] + cfg.seed_offset
+        session = get_session(cfg.sim_id)
+        session.attach(env, seed_for=lambda i: base + i, episode_length=cfg.episode_length,
+                       hold_steps=cfg.hold_steps)
+        self.session = session
+        logger.info("%s connected: task %s, split %s, %d px, cameras %s, seeds from %d", self, cfg.task, cfg.split,
+                    cfg.image_size, list(cfg.camera_names), base)
+
+    def disconnect(self) -> None:
+        if not self.is_connected:
+            raise DeviceNotConnectedError(f"{self} is not connected")
+        self.session.detach()
+        release_session(self.config.sim_id)
+        self.session = None
+
+    # -------------------------------------------------------------------- I/O
+    def _require(self) -> SimSession:
+        if not self.is_connected:
+            raise DeviceNotConnectedError(f"{self} is not connected; call connect() first")
+        return self.session
+
+    def get_observation(self) -> dict:
+        session = self._require()
+        session.begin_tick()
+        obs = session.observation
+        state = np.asarray(obs["agent_pos"], dtype=np.float32)
+        out = {key: float(state[i]) for i, key in enumerate(STATE_KEYS)}
+        for cam in self.config.camera_names:
+            out[cam] = obs["pixels"][cam]
+        return out
+
+    def send_action(self, action: dict) -> dict:
+        session = self._require()
+        missing = [k for k in ACTION_KEYS if k not in action]
+        if missing:
+            raise KeyError(f"{self}: action is missing {missing}; it needs {list(ACTION_KEYS)} (absolute peg-tip "
+                           f"target, detector frame) and got {sorted(action)}")
+        target = np.array([float(action[k]) for k in ACTION_KEYS], dtype=np.float64)
+        applied = session.step(target)
+        return {k: float(applied[i]) for i, k in enumerate(ACTION_KEYS)}
