@@ -34,14 +34,21 @@ class PrefflowScriptedTeleopConfig(TeleoperatorConfig):
             LeRobot's timers, and takeovers never happen unless somebody presses the keys.
         gate: the takeover gate's thresholds, as ``prefflow-sim takeovers`` uses them
             (e.g. ``--teleop.gate.reaction_delay=6 --teleop.gate.max_takeovers=2``).
+        look_again_after: takeover mode: after this many actions of a correction, pause once (DAgger PAUSED) and
+            then continue it; 0 = never. Produces the joined corrections DAgger's continuous recording cannot mark.
+        look_again_steps: control steps such a pause lasts.
     """
 
     sim_id: str = DEFAULT_SIM_ID
     mode: str = "demo"
     link_dir: str | None = None
     gate: GateConfig = field(default_factory=GateConfig)
+    look_again_after: int = 0
+    look_again_steps: int = 10
 
     def __post_init__(self):
         if self.mode not in MODES:
             raise ValueError(f"--teleop.mode={self.mode!r}; use demo (lerobot-record) or takeover "
                              "(lerobot-rollout --strategy.type=dagger)")
+        if self.look_again_after < 0 or self.look_again_steps < 1:
+            raise ValueError("--teleop.look_again_after must be >= 0 and --teleop.look_again_steps >= 1")

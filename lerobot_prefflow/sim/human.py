@@ -29,6 +29,13 @@ Two modes (``--teleop.mode``):
     question ends the correction, which it logs as ``{"event": "correction", ...}``. It holds the robot (no reset)
     from its request until then, and while the keyboard half reports that DAgger is not AUTONOMOUS.
 
+Looking again (``look_again_after`` > 0, takeover mode): after that many answered actions of a correction the
+human pauses once (``{"want": "pause"}``: DAgger CORRECTING -> PAUSED) for ``look_again_steps`` control steps, then
+continues the same correction (``{"want": "correct", "why": "look_again_done"}``: PAUSED -> CORRECTING), its hand
+where it left it. This is the case DAgger's continuous recording cannot mark: PAUSED ticks are not recorded, so the
+two parts form one unbroken run of ``intervention = True`` frames (a *join*); in corrections-only mode the pause
+ends an episode, so the parts are two episodes. The correction's log lists the pause (``pauses``).
+
 Step convention: ``steps`` is the session episode's control-step count; the gate sees the state after each step
 (= the state before the next tick's action), as in ``run_takeover_episode``. A correction's ``frames`` is the
 number of actions the human answered; DAgger records one frame per CORRECTING tick, and with
@@ -56,12 +63,14 @@ ENGAGED_ALIGN_SLACK = 3e-4  # as run_takeover_episode's handback test (sim/takeo
 
 class ScriptedHuman:
     def __init__(self, mode: str, gate: GateConfig | None = None, link_dir: str | Path | None = None,
-                 fps: int = 30):
+                 fps: int = 30, look_again_after: int = 0, look_again_steps: int = 10):
         if mode not in MODES:
             raise ValueError(f"unknown scripted-human mode {mode!r}; use one of {', '.join(MODES)}")
         self.mode = mode
         self.gate_cfg = gate or GateConfig()
         self.fps = fps
+        self.look_again_after = int(look_again_after)
+        self.look_again_steps = int(look_again_steps)
         self.link_dir = Path(link_dir) if link_dir else None
         self._out = JsonlWriter(self.link_dir / HUMAN_FILE) if self.link_dir else None
         self._inbox = JsonlTail(self.link_dir / KEYBOARD_FILE) if self.link_dir else None
@@ -76,7 +85,9 @@ class ScriptedHuman:
     def _reset_episode_state(self) -> None:
         self.expert: ScriptedExpert | None = None
         self.gate: TakeoverGate | None = None
-        self.phase = "armed"  # takeover mode: armed | reacting | requested | correcting | handing_back
+        # takeover mode: armed | reacting | requested | correcting | handing_back, and while looking again
+        # pausing (asked DAgger to pause) | paused | resuming (asked to correct again)
+        self.phase = "armed"
         self.demo_started = False
         self.takeovers = 0
         self._last_end = -(10**9)
@@ -86,6 +97,8 @@ class ScriptedHuman:
         self._start_step = 0
         self._unasked_steps = 0
         self._asked = False
+        self._pauses: list[list[int]] = []
+        self._pause_count = 0
 
     # ------------------------------------------------------------------ link
     def _say(self, **message) -> None:
@@ -145,7 +158,7 @@ class ScriptedHuman:
         self._hear()
         if self.mode == "demo":
             return self._inbox is not None and self.demo_started and self._episode_index not in self._closed
-        if self.phase in ("correcting", "handing_back"):
+        if self.phase in ("correcting", "handing_back", "pausing", "paused", "resuming"):
             return True
         if self.phase == "requested":
             return self._out is not None  # without a keyboard half nobody will act on the request
@@ -173,10 +186,14 @@ class ScriptedHuman:
             self.phase = "correcting"
             self._answers = 0
             self._unasked_steps = 0
+            self._pauses = []
             self._start_step = ep.steps
             self.takeovers += 1
             self.expert.takeover(state)
             self._say(event="correction_start", episode=ep.index, step=ep.steps, reason=reason)
+        if self.phase == "resuming":  # looked again: the same correction goes on, the hand where it was
+            self.phase = "correcting"
+            self._pauses[-1].append(ep.steps)
         self._asked = True
         self._answers += 1
         return self.expert.act(state)
@@ -189,10 +206,25 @@ class ScriptedHuman:
         state = session.privileged_state()
         steps = ep.steps
         self.gate.observe(state)
-        if self.phase in ("correcting", "handing_back") and not self._asked:
-            self._unasked_steps += 1
         if self.phase == "handing_back" and not self._asked:
-            self._end_correction(ep, steps)
+            self._end_correction(ep, steps)  # the first step LeRobot did not ask: DAgger left CORRECTING
+        if self.phase in ("correcting", "pausing", "paused", "resuming") and not self._asked:
+            self._unasked_steps += 1  # the follower's slide, or a look-again pause
+        if self.phase in ("pausing", "paused", "resuming") and ep.finished:
+            self.phase = "handing_back"  # the time limit ran out while looking again
+            self._say(want="autonomous", episode=ep.index, step=steps, why="finished")
+        if self.phase == "pausing" and not self._asked:
+            self.phase, self._pause_count = "paused", 0
+            self._pauses.append([steps])
+        if self.phase == "paused":
+            self._pause_count += 1
+            if self._pause_count >= self.look_again_steps:
+                self.phase = "resuming"
+                self._say(want="correct", episode=ep.index, step=steps, why="look_again_done")
+        if (self.phase == "correcting" and self.look_again_after > 0 and not self._pauses
+                and self._answers >= self.look_again_after and not ep.finished):
+            self.phase = "pausing"
+            self._say(want="pause", episode=ep.index, step=steps, why="look_again")
         if self.phase == "correcting":
             engaged = (state["insertion_depth"] >= cfg.handback_depth
                        and state["misalignment"] <= spec.clearance + ENGAGED_ALIGN_SLACK)
@@ -217,7 +249,8 @@ class ScriptedHuman:
 
     def _end_correction(self, ep, steps: int) -> None:
         record = {"episode": ep.index, "seed": ep.seed, "reason": self._reason, "start_step": self._start_step,
-                  "end_step": steps, "frames": self._answers, "unasked_steps": self._unasked_steps}
+                  "end_step": steps, "frames": self._answers, "unasked_steps": self._unasked_steps,
+                  "pauses": self._pauses}
         self.corrections.append(record)
         self._say(event="correction", **record)
         self.phase = "armed"

@@ -6,6 +6,9 @@
         -- lerobot-rollout --strategy.type=dagger --teleop.type=prefflow_scripted --teleop.mode=takeover \\
            --teleop.link_dir=DIR ...
 
+``python lerobot_prefflow/sim/keyboard_driver.py ...`` (the file) does the same and starts in milliseconds: it then
+imports only the standard library and ``link.py``, not the package (whose ``__init__`` imports LeRobot).
+
 Why a pseudo-terminal: with no display (``DISPLAY``/``WAYLAND_DISPLAY`` unset; the driver unsets both for the
 child) LeRobot reads its keys from the controlling TTY (``lerobot/utils/keyboard_input.py``
 ``create_key_listener`` → ``TerminalKeyListener`` on ``sys.stdin``), and with no TTY it has no keys at all, so no
@@ -23,7 +26,8 @@ What it types, and when (the hands' wishes arrive through the link, :mod:`lerobo
     robot has reset) → ``n`` to end the reset phase early. A recording that began before the robot had reset (the
     reset phase ran out) would start with the old scene, so it is re-recorded (``r``).
 ``lerobot-rollout --strategy.type=dagger`` (``--teleop.mode=takeover``)
-    The driver keeps DAgger's phase (heard from ``Phase transition: a -> b``) moving toward what the human wants:
+    The driver keeps DAgger's phase (heard from ``Phase transition: a -> b``) moving toward what the human wants
+    (``correct`` / ``autonomous`` / ``pause``):
     AUTONOMOUS -space-> PAUSED -tab-> CORRECTING -tab-> PAUSED -space-> AUTONOMOUS (``--strategy.keyboard.*`` keys
     are read from the command). One key at a time, each after LeRobot logged the previous transition: DAgger keeps
     one pending request and checks it against the current phase when the key arrives, so a ``tab`` typed before the
@@ -50,7 +54,11 @@ import sys
 import time
 from pathlib import Path
 
-from lerobot_prefflow.sim.link import HUMAN_FILE, KEYBOARD_FILE, JsonlTail, JsonlWriter
+if __package__:
+    from .link import HUMAN_FILE, KEYBOARD_FILE, JsonlTail, JsonlWriter
+else:  # run as a file (`python lerobot_prefflow/sim/keyboard_driver.py -- ...`): import only the stdlib-only link
+    # module next to it, not the package, whose __init__ imports LeRobot's policy configs (~20 s of start-up)
+    from link import HUMAN_FILE, KEYBOARD_FILE, JsonlTail, JsonlWriter  # type: ignore[no-redef]
 
 # What LeRobot 0.6.1 prints (file:line in src/lerobot/).
 LISTENER_READY = "Using terminal keyboard input"  # utils/keyboard_input.py:385
@@ -93,11 +101,11 @@ def _key_bytes(name: str) -> bytes:
 class Terminal:
     """A child process whose stdin/stdout/stderr are one pseudo-terminal."""
 
-    def __init__(self, cmd: list[str], log_path: Path | None, echo: bool):
+    def __init__(self, cmd: list[str], log_path: Path | None, echo: bool, env: dict | None = None):
         import pty
 
         self.master, slave = pty.openpty()
-        env = dict(os.environ)
+        env = dict(os.environ if env is None else env)
         env.pop("DISPLAY", None)  # a display would make LeRobot use pynput, which reads the real keyboard
         env.pop("WAYLAND_DISPLAY", None)
         env.setdefault("PYTHONUNBUFFERED", "1")
@@ -266,7 +274,10 @@ class DaggerOperator(Operator):
         ("paused", "correcting"): "correction",
         ("correcting", "autonomous"): "correction",
         ("paused", "autonomous"): "pause_resume",
+        ("correcting", "paused"): "correction",
+        ("autonomous", "paused"): "pause_resume",
     }
+    WANTS = {"correct": "correcting", "autonomous": "autonomous", "pause": "paused"}
 
     def __init__(self, term, link, ack_timeout, cmd: list[str], episodes: int | None):
         super().__init__(term, link, ack_timeout)
@@ -299,10 +310,8 @@ class DaggerOperator(Operator):
             self.corrections_saved += 1
 
     def on_hand(self, msg: dict) -> None:
-        if msg.get("want") == "correct":
-            self.wanted = "correcting"
-        elif msg.get("want") == "autonomous":
-            self.wanted = "autonomous"
+        if msg.get("want") in self.WANTS:
+            self.wanted = self.WANTS[msg["want"]]
         if msg.get("event") == "episode_end":
             self.episodes_done += 1
 
@@ -358,13 +367,16 @@ def check_command(cmd: list[str]) -> tuple[str, Path]:
 
 
 def drive(cmd: list[str], timeout: float = 600.0, episodes: int | None = None, log: Path | None = None,
-          ack_timeout: float = 10.0, echo: bool = False) -> dict:
-    """Run ``cmd`` under a pty and type its keys. Returns a summary (``returncode``, keys, transitions, ...)."""
+          ack_timeout: float = 10.0, echo: bool = False, env: dict | None = None) -> dict:
+    """Run ``cmd`` under a pty and type its keys. Returns a summary (``returncode``, ``error``, ``keys``, and per
+    CLI ``recordings`` or ``transitions``). ``env``: the child's environment (default: this process's)."""
     kind, link = check_command(cmd)
     link.mkdir(parents=True, exist_ok=True)
     for name in (HUMAN_FILE, KEYBOARD_FILE):  # this session owns the link; stale messages would mislead both halves
         (link / name).unlink(missing_ok=True)
-    term = Terminal(cmd, log, echo)
+    if log is not None:
+        Path(log).parent.mkdir(parents=True, exist_ok=True)
+    term = Terminal(cmd, log, echo, env)
     op = (RecordOperator(term, link, ack_timeout) if kind == "record"
           else DaggerOperator(term, link, ack_timeout, cmd, episodes))
     error, deadline = None, time.time() + timeout

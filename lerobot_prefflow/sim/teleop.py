@@ -69,7 +69,8 @@ class PrefflowScriptedTeleop(Teleoperator):
             raise DeviceAlreadyConnectedError(f"{self} is already connected")
         cfg = self.config
         self.session = get_session(cfg.sim_id)
-        self.human = ScriptedHuman(cfg.mode, gate=cfg.gate, link_dir=cfg.link_dir)
+        self.human = ScriptedHuman(cfg.mode, gate=cfg.gate, link_dir=cfg.link_dir,
+                                   look_again_after=cfg.look_again_after, look_again_steps=cfg.look_again_steps)
         self.session.add_observer(self.human)
         logger.info("%s connected: mode %s, sim_id %s, link %s", self, cfg.mode, cfg.sim_id, cfg.link_dir)
 

@@ -1,0 +1,418 @@
+"""The real LeRobot recording loop in simulation (issue 22, items 1-3).
+
+In-process tests check the `prefflow_sim` robot and `prefflow_scripted` teleoperator against LeRobot's own
+factories and against the sim's own expert. The slow tests run LeRobot's console scripts in subprocesses, as a user
+does: `lerobot-record` demos and `lerobot-rollout --strategy.type=dagger` takeovers (continuous and corrections-only),
+each under the keyboard driver's pseudo-terminal, then `prefflow-pairs` on what they wrote. Nothing in LeRobot is
+patched: the scripted human only answers `get_action` and has its keys typed into LeRobot's terminal.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+BIN = Path(sys.executable).parent
+REPO = Path(__file__).resolve().parents[1]
+TASK = "insert the usb connector into the port"
+IMG = 32
+K = 5  # converter window; the tiny base's chunk is 20
+STATE_KEYS = ["x.pos", "y.pos", "z.pos", "yaw.pos", "x.vel", "y.vel", "z.vel"]
+ACTION_KEYS = ["x.pos", "y.pos", "z.pos", "yaw.pos"]
+CAMERAS = ["observation.images.wrist", "observation.images.front", "observation.images.side"]
+
+
+def cli_env(home: Path) -> dict:
+    env = dict(os.environ, HF_HUB_OFFLINE="1", HF_LEROBOT_HOME=str(home), MUJOCO_GL="egl", LP_NUM_THREADS="0",
+               WANDB_MODE="disabled", OMP_NUM_THREADS="1")
+    # The CLIs must import this checkout (LeRobot's plugin discovery imports `lerobot_policy_prefflow`).
+    env["PYTHONPATH"] = os.pathsep.join([str(REPO), *filter(None, [os.environ.get("PYTHONPATH")])])
+    env.pop("DISPLAY", None)
+    return env
+
+
+def run(cmd: list[str], cwd: Path, timeout: int = 600) -> subprocess.CompletedProcess:
+    proc = subprocess.run(cmd, cwd=cwd, env=cli_env(cwd / "lerobot_home"), capture_output=True, text=True,
+                          timeout=timeout)
+    assert proc.returncode == 0, f"{cmd[0]} failed ({proc.returncode}):\n{proc.stdout[-3000:]}\n{proc.stderr[-6000:]}"
+    return proc
+
+
+def drive(cmd: list[str], work: Path, **kwargs) -> dict:
+    """LeRobot's CLI under the keyboard driver (in this process; the CLI is its pty child)."""
+    from lerobot_prefflow.sim.keyboard_driver import drive as _drive
+
+    result = _drive(cmd, log=work / "terminal.log", env=cli_env(work / "lerobot_home"), **kwargs)
+    log = (work / "terminal.log").read_text(errors="replace")
+    assert result["error"] is None and result["returncode"] == 0, f"{result}\n{log[-6000:]}"
+    return result
+
+
+def episodes_of(root: Path, repo_id: str) -> tuple[dict, list[dict]]:
+    """(info.json, per episode: {'state', 'action', 'intervention'?}) read with LeRobot's own dataset class."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    ds = LeRobotDataset(repo_id, root=root)
+    cols = ["episode_index", "frame_index", "observation.state", "action"]
+    cols += ["intervention"] if "intervention" in ds.meta.features else []
+    table = ds.hf_dataset.select_columns(cols)[:]
+    ep = np.asarray([int(x) for x in table["episode_index"]])
+    out = []
+    for e in np.unique(ep):
+        rows = np.flatnonzero(ep == e)
+        item = {"state": np.stack([np.asarray(table["observation.state"][r]) for r in rows]),
+                "action": np.stack([np.asarray(table["action"][r]) for r in rows]),
+                "frames": np.asarray([int(table["frame_index"][r]) for r in rows])}
+        if "intervention" in table:
+            item["intervention"] = np.asarray([bool(np.asarray(table["intervention"][r]).reshape(-1)[0])
+                                               for r in rows])
+        out.append(item)
+    return ds.meta.info, out
+
+
+def true_runs(flags: np.ndarray) -> list[int]:
+    runs, n = [], 0
+    for f in list(flags) + [False]:
+        if f:
+            n += 1
+        elif n:
+            runs.append(n)
+            n = 0
+    return runs
+
+
+def link_messages(work: Path, name: str = "human.jsonl") -> list[dict]:
+    from lerobot_prefflow.sim.link import read_all
+
+    return read_all(work / "link" / name)
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# In process: LeRobot's factories, the features rollout keeps, the robot's own resets, the expert
+# ----------------------------------------------------------------------------------------------------------------
+@pytest.fixture
+def devices(tmp_path):
+    """A connected robot + teleoperator built by LeRobot's factories; disconnected afterwards."""
+    from lerobot.robots import make_robot_from_config
+    from lerobot.teleoperators import make_teleoperator_from_config
+
+    from lerobot_prefflow.sim.config_robot import PrefflowSimRobotConfig
+    from lerobot_prefflow.sim.config_teleop import PrefflowScriptedTeleopConfig
+
+    made = []
+
+    def make(robot_kw: dict, teleop_kw: dict):
+        sim_id = f"test-{len(made)}-{tmp_path.name}"
+        robot = make_robot_from_config(PrefflowSimRobotConfig(sim_id=sim_id, image_size=IMG,
+                                                              calibration_dir=tmp_path, **robot_kw))
+        teleop = make_teleoperator_from_config(PrefflowScriptedTeleopConfig(sim_id=sim_id, calibration_dir=tmp_path,
+                                                                            **teleop_kw))
+        teleop.connect()  # before the robot, as lerobot-record does
+        robot.connect()
+        made.append((robot, teleop))
+        return robot, teleop
+
+    yield make
+    for robot, teleop in made:
+        if robot.is_connected:
+            robot.disconnect()
+        if teleop.is_connected:
+            teleop.disconnect()
+
+
+def test_lerobots_factories_build_the_plugins_and_rollout_keeps_every_feature(devices):
+    from lerobot_prefflow.sim.robot import PrefflowSimRobot
+    from lerobot_prefflow.sim.teleop import PrefflowScriptedTeleop
+
+    robot, teleop = devices({}, {})
+    assert isinstance(robot, PrefflowSimRobot) and isinstance(teleop, PrefflowScriptedTeleop)
+    feats = robot.observation_features
+    scalars = [k for k, v in feats.items() if v is float]
+    cameras = {k: v for k, v in feats.items() if isinstance(v, tuple)}
+    # lerobot-rollout keeps camera tuples and float features ending in .pos / .vel (rollout/context.py)
+    assert scalars == STATE_KEYS and all(k.endswith((".pos", ".vel")) for k in scalars)
+    assert cameras == {"wrist": (IMG, IMG, 3), "front": (IMG, IMG, 3), "side": (IMG, IMG, 3)}
+    assert list(robot.action_features) == ACTION_KEYS == list(teleop.action_features)
+    assert teleop.feedback_features == {}  # non-actuated: DAgger slides the follower instead
+    obs = robot.get_observation()
+    assert set(obs) == set(feats) and obs["wrist"].shape == (IMG, IMG, 3) and obs["wrist"].dtype == np.uint8
+
+
+def test_demo_ticks_are_the_sims_expert_demo_and_the_robot_resets_itself(devices):
+    """Ticked as lerobot-record ticks (no keyboard link: the human starts at once), the robot + teleop reproduce
+    `prefflow-sim demos`' expert rollout of the same seed exactly; the robot then holds the finished episode for
+    `hold_steps` steps and resets itself to the next seed."""
+    from lerobot_prefflow.sim.env import PrefFlowInsertionEnv
+    from lerobot_prefflow.sim.expert import run_expert_episode
+
+    env = PrefFlowInsertionEnv("usb", "demo", IMG, observation_type="agent_pos")
+    expected = []
+    ref = run_expert_episode(env, seed=0, on_step=lambda o, a, i: expected.append((o["agent_pos"][:7], a)))
+    env.close()
+    assert ref["success"]
+
+    robot, teleop = devices({"hold_steps": 3}, {"mode": "demo"})
+    got, episodes = [], []
+    for _ in range(ref["steps"] + 3 + 1):
+        obs = robot.get_observation()
+        episodes.append(robot.session.episode.index)
+        action = teleop.get_action()
+        got.append((np.array([obs[k] for k in STATE_KEYS]), np.array([action[k] for k in ACTION_KEYS])))
+        robot.send_action(action)
+    n = ref["steps"]
+    np.testing.assert_allclose(np.stack([g[0] for g in got[:n]]), np.stack([e[0] for e in expected]), atol=1e-6)
+    np.testing.assert_array_equal(np.stack([g[1] for g in got[:n]]), np.stack([e[1] for e in expected]))
+    assert episodes == [0] * (n + 3) + [1]  # held for 3 steps after success, then episode 1
+    assert robot.session.episode.seed == 1 and robot.session.episode.steps == 1
+
+
+def test_the_robot_never_resets_during_a_correction(devices):
+    robot, teleop = devices({"episode_length": 5, "hold_steps": 0, "split": "deploy", "seeds": "takeovers"},
+                            {"mode": "takeover"})
+    human = teleop.human
+    for _ in range(10):  # DAgger CORRECTING: the teleop is asked every tick, past the episode's time limit
+        robot.get_observation()
+        robot.send_action(teleop.get_action())
+    assert robot.session.episode.index == 0 and robot.session.episode.finished
+    robot.get_observation()
+    robot.send_action({k: v for k, v in zip(ACTION_KEYS, robot.session.target, strict=True)})  # PAUSED: not asked
+    assert [c["frames"] for c in human.corrections] == [10] and human.corrections[0]["reason"] == "external"
+    robot.get_observation()  # released: the next tick starts the next episode
+    assert robot.session.episode.index == 1 and robot.session.episode.seed == 100_001
+
+
+def test_a_teleop_without_its_robot_says_how_to_pair_them(tmp_path):
+    from lerobot.teleoperators import make_teleoperator_from_config
+
+    from lerobot_prefflow.sim.config_teleop import PrefflowScriptedTeleopConfig
+
+    teleop = make_teleoperator_from_config(PrefflowScriptedTeleopConfig(sim_id="nobody", calibration_dir=tmp_path))
+    teleop.connect()
+    try:
+        with pytest.raises(ConnectionError, match=r"--robot.sim_id=X --teleop.sim_id=X"):
+            teleop.get_action()
+    finally:
+        teleop.disconnect()
+
+
+def test_configs_refuse_bad_values_with_the_fix():
+    from lerobot_prefflow.sim.config_robot import PrefflowSimRobotConfig
+    from lerobot_prefflow.sim.config_teleop import PrefflowScriptedTeleopConfig
+
+    with pytest.raises(ValueError, match="one of ethernet, usb, sata, charger"):
+        PrefflowSimRobotConfig(task="hdmi")
+    with pytest.raises(ValueError, match="camera_names"):
+        PrefflowSimRobotConfig(camera_names=["top"])
+    with pytest.raises(ValueError, match="takeover"):
+        PrefflowScriptedTeleopConfig(mode="dagger")
+
+
+def test_the_driver_refuses_commands_it_cannot_drive():
+    from lerobot_prefflow.sim.keyboard_driver import check_command
+
+    base = ["lerobot-rollout", "--teleop.type=prefflow_scripted", "--teleop.mode=takeover", "--teleop.link_dir=x"]
+    assert check_command([*base, "--strategy.type=dagger"]) == ("dagger", Path("x"))
+    with pytest.raises(SystemExit, match="--strategy.type=dagger"):
+        check_command([*base, "--strategy.type=sentry"])
+    with pytest.raises(SystemExit, match="--teleop.link_dir"):
+        check_command(["lerobot-record", "--teleop.type=prefflow_scripted"])
+    with pytest.raises(SystemExit, match="--teleop.mode=demo"):
+        check_command(["lerobot-record", "--teleop.type=prefflow_scripted", "--teleop.mode=takeover",
+                       "--teleop.link_dir=x"])
+
+
+@pytest.mark.slow
+def test_plugin_discovery_registers_both_types_without_importing_mujoco(tmp_path):
+    code = ("import sys; from lerobot.utils.import_utils import register_third_party_plugins; "
+            "register_third_party_plugins(); "
+            "from lerobot.robots.config import RobotConfig; from lerobot.teleoperators.config import "
+            "TeleoperatorConfig; print(RobotConfig.get_choice_class('prefflow_sim').__name__, "
+            "TeleoperatorConfig.get_choice_class('prefflow_scripted').__name__, 'mujoco' in sys.modules)")
+    out = run([sys.executable, "-c", code], cwd=tmp_path).stdout.split()
+    assert out[-3:] == ["PrefflowSimRobotConfig", "PrefflowScriptedTeleopConfig", "False"]
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# LeRobot's console scripts
+# ----------------------------------------------------------------------------------------------------------------
+ROBOT_FLAGS = ["--robot.type=prefflow_sim", f"--robot.image_size={IMG}", "--robot.task=usb"]
+COMMON = [f"--dataset.single_task={TASK}", "--dataset.push_to_hub=false", "--dataset.no_stamp=true",
+          "--play_sounds=false"]
+
+
+@pytest.fixture(scope="module")
+def demos(tmp_path_factory) -> dict:
+    work = tmp_path_factory.mktemp("record")
+    cmd = [str(BIN / "lerobot-record"), *ROBOT_FLAGS, "--teleop.type=prefflow_scripted", "--teleop.mode=demo",
+           f"--teleop.link_dir={work / 'link'}", "--dataset.repo_id=local/demos_usb",
+           f"--dataset.root={work / 'demos'}", "--dataset.num_episodes=2", "--dataset.episode_time_s=30",
+           "--dataset.reset_time_s=30", *COMMON]
+    summary = drive(cmd, work, timeout=400)
+    return {"work": work, "root": work / "demos", "summary": summary}
+
+
+@pytest.mark.slow
+def test_lerobot_record_writes_the_sims_expert_demos(demos):
+    from lerobot_prefflow.sim.env import PrefFlowInsertionEnv
+    from lerobot_prefflow.sim.expert import run_expert_episode
+
+    info, eps = episodes_of(demos["root"], "local/demos_usb")
+    feats = info["features"]
+    assert info["robot_type"] == "prefflow_sim" and info["fps"] == 30 and info["total_episodes"] == 2
+    assert feats["observation.state"]["names"] == STATE_KEYS and feats["action"]["names"] == ACTION_KEYS
+    assert all(feats[c]["dtype"] == "video" and tuple(feats[c]["shape"]) == (IMG, IMG, 3) for c in CAMERAS)
+    assert "intervention" not in feats
+    # one key per demo end and one per reset phase (n), nothing re-recorded
+    assert [k["key"] for k in demos["summary"]["keys"]] == ["n", "n", "n"]
+    assert [r.get("kept") for r in demos["summary"]["recordings"]] == [True, True]
+    for seed, ep in enumerate(eps):
+        env = PrefFlowInsertionEnv("usb", "demo", IMG, observation_type="agent_pos")
+        expected = []
+        ref = run_expert_episode(env, seed=seed, on_step=lambda o, a, i, e=expected: e.append((o["agent_pos"][:7], a)))
+        env.close()
+        n = ref["steps"]
+        # The human's hands wait for recording to begin: a few still frames at the start (the start pose), then
+        # exactly the sim's expert demo of that seed; the recording ends within a few frames of the success.
+        first = expected[0][1]
+        idle = next((o for o in range(6) if np.array_equal(ep["action"][o], first)), None)
+        assert idle is not None, ep["action"][:6]
+        np.testing.assert_allclose(ep["action"][:idle], np.repeat(ep["action"][:1], idle, axis=0))  # still
+        np.testing.assert_allclose(ep["state"][0], expected[0][0], atol=1e-6)
+        np.testing.assert_array_equal(ep["action"][idle:idle + n], np.stack([a for _, a in expected]))
+        np.testing.assert_allclose(ep["state"][idle:idle + n], np.stack([s for s, _ in expected]), atol=1e-6)
+        assert idle + n <= len(ep["action"]) <= idle + n + 5
+        np.testing.assert_array_equal(ep["frames"], np.arange(len(ep["frames"])))
+    starts = [m for m in link_messages(demos["work"]) if m.get("event") == "demo_start"]
+    assert [m["episode"] for m in starts] == [0, 1]
+
+
+@pytest.fixture(scope="module")
+def base(demos, tmp_path_factory) -> Path:
+    """A tiny random pi05_small with the demos' features and (exact global) statistics."""
+    from lerobot_prefflow.data.stats import write_global_quantiles
+    from lerobot_prefflow.policies.pi05_small.checkpoint import write_pi05_small_checkpoint
+
+    write_global_quantiles(demos["root"])  # LeRobot averages per-episode quantiles (see data/stats.py)
+    stats = json.loads((demos["root"] / "meta" / "stats.json").read_text())
+    stats = {k: {s: np.asarray(v, dtype=np.float32) for s, v in stats[k].items()}
+             for k in ("observation.state", "action")}
+    return write_pi05_small_checkpoint(tmp_path_factory.mktemp("base") / "pi05_small", CAMERAS, 7, 4,
+                                       image_size=IMG, stats=stats, chunk_size=20, n_action_steps=10,
+                                       num_inference_steps=3)
+
+
+@pytest.mark.slow
+def test_lerobot_train_trains_pi05_small_on_the_recorded_demos(demos, tmp_path):
+    run([str(BIN / "lerobot-train"), "--policy.type=pi05_small", "--dataset.repo_id=local/demos_usb",
+         f"--dataset.root={demos['root']}", f"--output_dir={tmp_path / 'out'}", "--steps=1", "--save_freq=1",
+         "--batch_size=4", "--policy.device=cpu", "--policy.push_to_hub=false", "--wandb.enable=false",
+         "--num_workers=0", "--log_freq=1", "--policy.chunk_size=20", "--policy.n_action_steps=10"], cwd=tmp_path)
+    config = json.loads((tmp_path / "out" / "checkpoints" / "last" / "pretrained_model" / "config.json").read_text())
+    assert config["type"] == "pi05_small"
+    assert config["input_features"]["observation.state"]["shape"] == [7]
+    assert sorted(k for k, v in config["input_features"].items() if v["type"] == "VISUAL") == sorted(CAMERAS)
+
+
+def rollout_cmd(work: Path, base: Path, repo_id: str, *extra: str) -> list[str]:
+    return [str(BIN / "lerobot-rollout"), "--strategy.type=dagger", f"--policy.path={base}", *ROBOT_FLAGS,
+            "--robot.split=deploy", "--robot.seeds=takeovers", "--robot.episode_length=90", "--robot.hold_steps=5",
+            "--teleop.type=prefflow_scripted", "--teleop.mode=takeover", f"--teleop.link_dir={work / 'link'}",
+            f"--dataset.repo_id={repo_id}", f"--dataset.root={work / 'takeovers'}", *COMMON,
+            "--return_to_initial_position=false", "--device=cpu", *extra]
+
+
+@pytest.fixture(scope="module")
+def continuous(base, tmp_path_factory) -> dict:
+    """record_autonomous=true, LeRobot's default smooth handover, and a human who pauses once per correction to
+    look again (the join DAgger cannot mark)."""
+    work = tmp_path_factory.mktemp("dagger_continuous")
+    cmd = rollout_cmd(work, base, "local/rollout_usb", "--strategy.record_autonomous=true",
+                      "--teleop.look_again_after=4", "--teleop.look_again_steps=4", "--robot.episode_length=150")
+    summary = drive(cmd, work, timeout=400, episodes=2)
+    return {"work": work, "root": work / "takeovers", "summary": summary}
+
+
+@pytest.mark.slow
+def test_dagger_continuous_tags_the_scripted_humans_corrections(continuous, demos):
+    info, eps = episodes_of(continuous["root"], "local/rollout_usb")
+    demo_info, _ = episodes_of(demos["root"], "local/demos_usb")
+    feats = info["features"]
+    assert feats["intervention"] == {"dtype": "bool", "shape": [1], "names": None}
+    assert {k: v for k, v in feats.items() if k != "intervention"} == demo_info["features"]  # same robot, same columns
+    assert info["total_episodes"] == 1  # continuous: one episode per ~200 MB of video
+    flags = eps[0]["intervention"]
+    messages = link_messages(continuous["work"])
+    corrections = [m for m in messages if m.get("event") == "correction"]
+    ended = [m for m in messages if m.get("event") == "episode_end"]
+    assert len(ended) >= 2 and len(corrections) >= 1, messages
+    # Each correction is one unbroken run of True frames, its look-again pause included (a join: PAUSED ticks are
+    # not recorded). DAgger asks the non-actuated teleop once more, unrecorded, for the slide target at each
+    # PAUSED -> CORRECTING: at the takeover and after the pause.
+    resumed = [sum(len(p) == 2 for p in c["pauses"]) for c in corrections]  # a pause the time limit ended has 1
+    assert true_runs(flags) == [c["frames"] - 1 - r for c, r in zip(corrections, resumed, strict=True)]
+    assert sum(resumed) >= 1  # at least one join was recorded
+    assert (~flags).sum() > 0  # the policy's frames are recorded too
+    keys = [k["key"] for k in continuous["summary"]["keys"]]
+    assert keys.count("esc") == 1 and keys[-1] == "esc"
+    # per correction: space, tab (take over), tab, tab (look again), then tab, space (hand back)
+    transitions = [(t["from"], t["to"]) for t in continuous["summary"]["transitions"]]
+    assert transitions.count(("paused", "correcting")) == len(corrections) + sum(resumed)
+
+
+@pytest.fixture(scope="module")
+def corrections_only(base, tmp_path_factory) -> dict:
+    work = tmp_path_factory.mktemp("dagger_corrections")
+    cmd = rollout_cmd(work, base, "local/rollout_usb_corrections", "--strategy.record_autonomous=false",
+                      "--strategy.smooth_handover=false", "--dataset.num_episodes=2")
+    summary = drive(cmd, work, timeout=400, episodes=6)
+    return {"work": work, "root": work / "takeovers", "summary": summary}
+
+
+@pytest.mark.slow
+def test_dagger_corrections_only_writes_one_episode_per_correction(corrections_only):
+    info, eps = episodes_of(corrections_only["root"], "local/rollout_usb_corrections")
+    corrections = [m for m in link_messages(corrections_only["work"]) if m.get("event") == "correction"]
+    assert 1 <= len(corrections) <= 2 and info["total_episodes"] == len(corrections)
+    assert corrections_only["summary"]["corrections_saved"] == len(corrections)
+    # no smooth handover: every answered action is a recorded frame, all flagged
+    assert [len(e["intervention"]) for e in eps] == [c["frames"] for c in corrections]
+    assert all(e["intervention"].all() for e in eps)
+    assert all(c["unasked_steps"] == 0 for c in corrections)
+
+
+@pytest.mark.slow
+def test_prefflow_pairs_reads_lerobot_rollouts_dagger_datasets(continuous, corrections_only, demos, base, tmp_path):
+    """The converter's CLI on the continuous recording, its Python entry point on the corrections-only one."""
+    from lerobot_prefflow.data.convert import main as prefflow_pairs
+
+    _, demo_eps = episodes_of(demos["root"], "local/demos_usb")
+    anchors = sum(len(e["action"]) - K + 1 for e in demo_eps)
+    common = [f"--demos.root={demos['root']}", "--demos.repo_id=local/demos_usb", f"--policy.path={base}",
+              "--policy.device=cpu", f"--k={K}", "--progress=false", "--output.repo_id=local/pairs_usb"]
+    runs = {}
+    run([str(BIN / "prefflow-pairs"), "--takeovers.repo_id=local/rollout_usb",
+         f"--takeovers.root={continuous['root']}", *common, f"--output.root={tmp_path / 'pairs_continuous'}"],
+        cwd=tmp_path)
+    runs["continuous"] = (continuous, "local/rollout_usb", tmp_path / "pairs_continuous")
+    assert prefflow_pairs(["--takeovers.repo_id=local/rollout_usb_corrections",
+                           f"--takeovers.root={corrections_only['root']}", *common,
+                           f"--output.root={tmp_path / 'pairs_corrections'}"]) == 0
+    runs["corrections"] = (corrections_only, "local/rollout_usb_corrections", tmp_path / "pairs_corrections")
+    for name, (rec, repo_id, out) in runs.items():
+        _, eps = episodes_of(rec["root"], repo_id)
+        windows = sum(max(0, n - K + 1) for e in eps for n in true_runs(e["intervention"]))
+        stats = json.loads((out / "meta" / "prefflow_pairs.json").read_text())["stats"]
+        assert stats["windows"] == windows > 0, name
+        assert stats["anchors"] == anchors, name
+        out_info = json.loads((out / "meta" / "info.json").read_text())
+        assert out_info["total_frames"] == windows + anchors, name
+        if name == "corrections":
+            assert stats["corrections_only_episodes"] == len(eps) and stats["mixed_episodes"] == 0
+        else:
+            assert stats["mixed_episodes"] == 1
