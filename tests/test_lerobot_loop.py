@@ -227,17 +227,6 @@ def test_the_driver_refuses_commands_it_cannot_drive():
                        "--teleop.link_dir=x"])
 
 
-@pytest.mark.slow
-def test_plugin_discovery_registers_both_types_without_importing_mujoco(tmp_path):
-    code = ("import sys; from lerobot.utils.import_utils import register_third_party_plugins; "
-            "register_third_party_plugins(); "
-            "from lerobot.robots.config import RobotConfig; from lerobot.teleoperators.config import "
-            "TeleoperatorConfig; print(RobotConfig.get_choice_class('prefflow_sim').__name__, "
-            "TeleoperatorConfig.get_choice_class('prefflow_scripted').__name__, 'mujoco' in sys.modules)")
-    out = run([sys.executable, "-c", code], cwd=tmp_path).stdout.split()
-    assert out[-3:] == ["PrefflowSimRobotConfig", "PrefflowScriptedTeleopConfig", "False"]
-
-
 # ----------------------------------------------------------------------------------------------------------------
 # LeRobot's console scripts
 # ----------------------------------------------------------------------------------------------------------------
@@ -290,6 +279,10 @@ def test_lerobot_record_writes_the_sims_expert_demos(demos):
         np.testing.assert_array_equal(ep["frames"], np.arange(len(ep["frames"])))
     starts = [m for m in link_messages(demos["work"]) if m.get("event") == "demo_start"]
     assert [m["episode"] for m in starts] == [0, 1]
+    # LeRobot's plugin discovery found both types (the CLI built them) and nothing imported MuJoCo before connect()
+    log = (demos["work"] / "terminal.log").read_text(errors="replace")
+    assert "PrefflowScriptedTeleop connected: mode demo" in log and "PrefflowSimRobot connected" in log
+    assert "prefflow_sim: MuJoCo not imported before connect()" in log
 
 
 @pytest.fixture(scope="module")
@@ -343,7 +336,8 @@ def test_dagger_continuous_tags_the_scripted_humans_corrections(continuous, demo
     info, eps = episodes_of(continuous["root"], "local/rollout_usb")
     demo_info, _ = episodes_of(demos["root"], "local/demos_usb")
     feats = info["features"]
-    assert feats["intervention"] == {"dtype": "bool", "shape": [1], "names": None}
+    assert (feats["intervention"]["dtype"], tuple(feats["intervention"]["shape"])) == ("bool", (1,))
+    assert feats["intervention"]["names"] is None
     assert {k: v for k, v in feats.items() if k != "intervention"} == demo_info["features"]  # same robot, same columns
     assert info["total_episodes"] == 1  # continuous: one episode per ~200 MB of video
     flags = eps[0]["intervention"]

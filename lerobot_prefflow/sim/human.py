@@ -25,8 +25,9 @@ Two modes (``--teleop.mode``):
     first ``get_action`` starts the correction: the expert (``CORRECTION_EXPERT_PARAMS``, seeded from the episode
     seed) restarts from the current state. After at least ``min_segment`` answered actions with the peg engaged
     (depth >= ``handback_depth``, aligned), or ``max_segment`` actions, or when the episode finishes, it says
-    ``{"want": "autonomous"}`` and keeps answering until LeRobot stops asking; the first control step without a
-    question ends the correction, which it logs as ``{"event": "correction", ...}``. It holds the robot (no reset)
+    ``{"want": "autonomous"}`` and keeps answering until LeRobot stops asking: the correction ends on the first
+    control step without a question after the keyboard half heard DAgger leave CORRECTING (without a link: on
+    the first step without a question), and it is logged as ``{"event": "correction", ...}``. It holds the robot (no reset)
     from its request until then, and while the keyboard half reports that DAgger is not AUTONOMOUS.
 
 Looking again (``look_again_after`` > 0, takeover mode): after that many answered actions of a correction the
@@ -78,6 +79,7 @@ class ScriptedHuman:
         self._go: set[int] = set()
         self._closed: set[int] = set()
         self.lerobot_phase: str | None = None
+        self._exits = 0  # times the keyboard half heard DAgger leave CORRECTING
         self.corrections: list[dict] = []
         self._episode_index: int | None = None
         self._reset_episode_state()
@@ -99,6 +101,8 @@ class ScriptedHuman:
         self._asked = False
         self._pauses: list[list[int]] = []
         self._pause_count = 0
+        self._exit_base = 0
+        self._exits_needed = 1
 
     # ------------------------------------------------------------------ link
     def _say(self, **message) -> None:
@@ -115,6 +119,8 @@ class ScriptedHuman:
             if "closed" in msg:
                 self._closed.add(int(msg["closed"]))
             if "phase" in msg:
+                if self.lerobot_phase == "correcting" and msg["phase"] != "correcting":
+                    self._exits += 1
                 self.lerobot_phase = str(msg["phase"])
 
     def close(self) -> None:
@@ -187,6 +193,7 @@ class ScriptedHuman:
             self._answers = 0
             self._unasked_steps = 0
             self._pauses = []
+            self._exit_base, self._exits_needed = self._exits, 1
             self._start_step = ep.steps
             self.takeovers += 1
             self.expert.takeover(state)
@@ -206,15 +213,16 @@ class ScriptedHuman:
         state = session.privileged_state()
         steps = ep.steps
         self.gate.observe(state)
-        if self.phase == "handing_back" and not self._asked:
-            self._end_correction(ep, steps)  # the first step LeRobot did not ask: DAgger left CORRECTING
+        if self.phase == "handing_back" and self._left_correcting():
+            self._end_correction(ep, steps)
         if self.phase in ("correcting", "pausing", "paused", "resuming") and not self._asked:
             self._unasked_steps += 1  # the follower's slide, or a look-again pause
         if self.phase in ("pausing", "paused", "resuming") and ep.finished:
             self.phase = "handing_back"  # the time limit ran out while looking again
             self._say(want="autonomous", episode=ep.index, step=steps, why="finished")
-        if self.phase == "pausing" and not self._asked:
+        if self.phase == "pausing" and self._left_correcting():
             self.phase, self._pause_count = "paused", 0
+            self._exits_needed += 1  # the correction's end will be one more exit from CORRECTING
             self._pauses.append([steps])
         if self.phase == "paused":
             self._pause_count += 1
@@ -246,6 +254,21 @@ class ScriptedHuman:
             elif steps >= self._due:
                 self.phase = "requested"
                 self._say(want="correct", episode=ep.index, step=steps, reason=self._reason)
+
+    def _left_correcting(self) -> bool:
+        """Has DAgger left CORRECTING since the human asked it to (hand back, or pause)?
+
+        With the keyboard half: when it has heard one more ``correcting -> ...`` transition than this correction has
+        had so far (its pauses included), and LeRobot did not ask on this step. A step without a question alone is
+        not enough: DAgger's follower slide (PAUSED -> CORRECTING with ``smooth_handover``) runs ~31 control steps
+        without asking, and a handback decided during it (the episode ran out) would end the correction early.
+        Without a link that is all there is to go on.
+        """
+        if self._asked:
+            return False
+        if self._inbox is None:
+            return True
+        return self._exits - self._exit_base >= self._exits_needed
 
     def _end_correction(self, ep, steps: int) -> None:
         record = {"episode": ep.index, "seed": ep.seed, "reason": self._reason, "start_step": self._start_step,

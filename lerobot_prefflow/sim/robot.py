@@ -29,6 +29,7 @@ Contract:
 from __future__ import annotations
 
 import logging
+import sys
 from functools import cached_property
 
 import numpy as np
@@ -86,6 +87,9 @@ class PrefflowSimRobot(Robot):
     def connect(self, calibrate: bool = True) -> None:
         if self.is_connected:
             raise DeviceAlreadyConnectedError(f"{self} is already connected")
+        # Logged so that a run shows the contract held: nothing imported MuJoCo before the robot connected.
+        logger.info("prefflow_sim: MuJoCo %s before connect()",
+                    "was already imported" if "mujoco" in sys.modules else "not imported")
         try:
             from lerobot_prefflow.sim.env import PrefFlowInsertionEnv  # imports MuJoCo: only now
         except ImportError as err:
