@@ -80,6 +80,7 @@ class ScriptedHuman:
         self._closed: set[int] = set()
         self.lerobot_phase: str | None = None
         self._exits = 0  # times the keyboard half heard DAgger leave CORRECTING
+        self._warned = False
         self.corrections: list[dict] = []
         self._episode_index: int | None = None
         self._reset_episode_state()
@@ -108,6 +109,10 @@ class ScriptedHuman:
     def _say(self, **message) -> None:
         if self._out is not None:
             self._out.write(**message)
+        elif message.get("want") == "correct" and not self._warned:
+            self._warned = True
+            logger.warning("scripted human: wants to take over, but nobody types its keys: run the command under "
+                           "`python -m lerobot_prefflow.sim.keyboard_driver -- ...` with --teleop.link_dir=<folder>")
         logger.info("scripted human: %s", message)
 
     def _hear(self) -> None:
