@@ -26,9 +26,9 @@ Two modes (``--teleop.mode``):
     seed) restarts from the current state. After at least ``min_segment`` answered actions with the peg engaged
     (depth >= ``handback_depth``, aligned), or ``max_segment`` actions, or when the episode finishes, it says
     ``{"want": "autonomous"}`` and keeps answering until LeRobot stops asking: the correction ends on the first
-    control step without a question after the keyboard half heard DAgger leave CORRECTING (without a link: on
-    the first step without a question), and it is logged as ``{"event": "correction", ...}``. It holds the robot (no reset)
-    from its request until then, and while the keyboard half reports that DAgger is not AUTONOMOUS.
+    control step without a question after the keyboard half heard DAgger leave CORRECTING (without a link: on the
+    first step without a question), and it is logged as ``{"event": "correction", ...}``. It holds the robot (no
+    reset) from its request until then, and while the keyboard half reports that DAgger is not AUTONOMOUS.
 
 Looking again (``look_again_after`` > 0, takeover mode): after that many answered actions of a correction the
 human pauses once (``{"want": "pause"}``: DAgger CORRECTING -> PAUSED) for ``look_again_steps`` control steps, then

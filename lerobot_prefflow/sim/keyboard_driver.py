@@ -340,8 +340,8 @@ class DaggerOperator(Operator):
 def check_command(cmd: list[str]) -> tuple[str, Path]:
     """('record' | 'dagger', link folder) of a LeRobot command line, or a clear error."""
     if not cmd:
-        raise SystemExit("keyboard_driver: give the LeRobot command after `--`, e.g. "
-                         "`python -m lerobot_prefflow.sim.keyboard_driver -- lerobot-record --robot.type=prefflow_sim ...`")
+        raise SystemExit("keyboard_driver: give the LeRobot command after `--`, e.g. `python -m "
+                         "lerobot_prefflow.sim.keyboard_driver -- lerobot-record --robot.type=prefflow_sim ...`")
     words = " ".join(Path(c).name for c in cmd[:3])
     if "lerobot-record" in words or "lerobot_record" in words:
         kind, mode = "record", "demo"
@@ -382,10 +382,13 @@ def drive(cmd: list[str], timeout: float = 600.0, episodes: int | None = None, l
     error, deadline = None, time.time() + timeout
     try:
         while True:
-            for line in term.read_lines(0.01):
-                op.on_line(line)
+            lines = term.read_lines(0.01)
+            # The hands' messages first: whatever they say was written before the lines read with them were printed
+            # or is independent of them (e.g. the robot's reset comes before LeRobot's `Recording episode n`).
             for msg in op.hands.read_new():
                 op.on_hand(msg)
+            for line in lines:
+                op.on_line(line)
             op.tick()
             if term.eof and term.proc.poll() is not None:
                 break
