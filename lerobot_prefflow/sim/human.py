@@ -35,7 +35,8 @@ human pauses once (``{"want": "pause"}``: DAgger CORRECTING -> PAUSED) for ``loo
 continues the same correction (``{"want": "correct", "why": "look_again_done"}``: PAUSED -> CORRECTING), its hand
 where it left it. This is the case DAgger's continuous recording cannot mark: PAUSED ticks are not recorded, so the
 two parts form one unbroken run of ``intervention = True`` frames (a *join*); in corrections-only mode the pause
-ends an episode, so the parts are two episodes. The correction's log lists the pause (``pauses``).
+ends an episode, so the parts are two episodes. The correction's log lists the pause (``pauses``: [start step, end
+step]) and how many actions had been answered when it began (``answers_at_pauses``).
 
 Step convention: ``steps`` is the session episode's control-step count; the gate sees the state after each step
 (= the state before the next tick's action), as in ``run_takeover_episode``. A correction's ``frames`` is the
@@ -82,6 +83,7 @@ class ScriptedHuman:
         self._exits = 0  # times the keyboard half heard DAgger leave CORRECTING
         self._warned = False
         self.corrections: list[dict] = []
+        self._episode = None
         self._episode_index: int | None = None
         self._reset_episode_state()
 
@@ -101,6 +103,7 @@ class ScriptedHuman:
         self._unasked_steps = 0
         self._asked = False
         self._pauses: list[list[int]] = []
+        self._answers_at_pause: list[int] = []
         self._pause_count = 0
         self._exit_base = 0
         self._exits_needed = 1
@@ -135,9 +138,9 @@ class ScriptedHuman:
     # --------------------------------------------------------------- observer
     def on_episode_start(self, session: SimSession) -> None:
         ep = session.episode
-        if ep.index == self._episode_index:
+        if ep is self._episode:
             return  # told twice (registered while the episode was running)
-        self._episode_index = ep.index
+        self._episode, self._episode_index = ep, ep.index
         self._reset_episode_state()
         spec = session.env.spec_task
         state = session.privileged_state()
@@ -197,7 +200,7 @@ class ScriptedHuman:
             self.phase = "correcting"
             self._answers = 0
             self._unasked_steps = 0
-            self._pauses = []
+            self._pauses, self._answers_at_pause = [], []
             self._exit_base, self._exits_needed = self._exits, 1
             self._start_step = ep.steps
             self.takeovers += 1
@@ -229,6 +232,7 @@ class ScriptedHuman:
             self.phase, self._pause_count = "paused", 0
             self._exits_needed += 1  # the correction's end will be one more exit from CORRECTING
             self._pauses.append([steps])
+            self._answers_at_pause.append(self._answers)
         if self.phase == "paused":
             self._pause_count += 1
             if self._pause_count >= self.look_again_steps:
@@ -278,7 +282,7 @@ class ScriptedHuman:
     def _end_correction(self, ep, steps: int) -> None:
         record = {"episode": ep.index, "seed": ep.seed, "reason": self._reason, "start_step": self._start_step,
                   "end_step": steps, "frames": self._answers, "unasked_steps": self._unasked_steps,
-                  "pauses": self._pauses}
+                  "pauses": self._pauses, "answers_at_pauses": self._answers_at_pause}
         self.corrections.append(record)
         self._say(event="correction", **record)
         self.phase = "armed"
