@@ -383,12 +383,12 @@ def test_dagger_corrections_only_writes_one_episode_per_correction(corrections_o
 @pytest.mark.slow
 def test_prefflow_pairs_reads_lerobot_rollouts_dagger_datasets(continuous, corrections_only, demos, base, tmp_path):
     """The converter's CLI on the continuous recording, its Python entry point on the corrections-only one."""
-    from lerobot_prefflow.data.convert import main as prefflow_pairs
+    from lerobot_prefflow.scripts.prefflow_pairs import main as prefflow_pairs
 
     _, demo_eps = episodes_of(demos["root"], "local/demos_usb")
     anchors = sum(len(e["action"]) - K + 1 for e in demo_eps)
     common = [f"--demos.root={demos['root']}", "--demos.repo_id=local/demos_usb", f"--policy.path={base}",
-              "--policy.device=cpu", f"--k={K}", "--progress=false", "--output.repo_id=local/pairs_usb"]
+              "--policy.device=cpu", f"--scored_steps={K}", "--progress=false", "--output.repo_id=local/pairs_usb"]
     runs = {}
     run([str(BIN / "prefflow-pairs"), "--takeovers.repo_id=local/rollout_usb",
          f"--takeovers.root={continuous['root']}", *common, f"--output.root={tmp_path / 'pairs_continuous'}"],
