@@ -62,18 +62,27 @@ system_packages
 mkdir -p "$root"
 # One builder at a time: parallel CI jobs or shells wait here instead of racing on the same folder.
 exec 9>"$root/.lock-$key"
+pip_log="$root/pip-$key.log"
+quiet_pip() {  # pip's output (warnings included) goes to a log, shown only if pip fails
+    if ! PIP_CONSTRAINT="" "$venv/bin/pip" "$@" >>"$pip_log" 2>&1; then
+        echo "error: pip $* failed; its output (from $pip_log):" >&2
+        tail -n 40 "$pip_log" >&2
+        exit 1
+    fi
+}
 flock 9
+: >"$pip_log"  # this run's pip output only
 if [ ! -f "$venv/.complete" ]; then
     echo "creating $venv with $py (first time: about 3 minutes)" >&2
     rm -rf "$venv"
     mkdir -p "$root"
     "$py" -m venv "$venv"
     # The machine-wide pip constraint (if any) caps torch for other Pythons; LeRobot pins its own range.
-    PIP_CONSTRAINT="" "$venv/bin/pip" install -q --upgrade pip >&2
-    PIP_CONSTRAINT="" "$venv/bin/pip" install -q -e "$here[sim,bench,test]" >&2
+    quiet_pip install -q --upgrade pip
+    quiet_pip install -q -e "$here[sim,bench,test]"
     touch "$venv/.complete"
 else
     # Re-link this checkout (a fresh clone lives in another folder) without touching dependencies.
-    PIP_CONSTRAINT="" "$venv/bin/pip" install -q --no-deps --no-build-isolation -e "$here" >&2
+    quiet_pip install -q --no-deps --no-build-isolation -e "$here"
 fi
 echo "$venv"

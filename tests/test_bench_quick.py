@@ -22,7 +22,25 @@ def quick_run(tmp_path_factory) -> Path:
     proc = subprocess.run([str(BIN / "prefflow-bench"), "--preset=quick"],
                           cwd=work, env=env, capture_output=True, text=True, timeout=1800)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-6000:]
-    return work / "outputs" / "bench" / "quick"
+    out = work / "outputs" / "bench" / "quick"
+    (out / "console.txt").write_text(proc.stdout + proc.stderr)  # what the terminal showed
+    return out
+
+
+def test_the_console_is_short_and_ends_with_the_result(quick_run):
+    """A line per stage kind, no library or encoder output (that is in the logs), then Table I with intervals."""
+    lines = (quick_run / "console.txt").read_text().split("\n")
+    assert len(lines) < 60, "\n".join(lines)
+    text = "\n".join(lines)
+    for noise in ("Svt[", "[mp4 @", "libx264", "Map:", "lerobot.configs", "WARNING", "Traceback"):
+        assert noise not in text, noise
+    for kind in ("demos", "base", "takeovers", "pairs", "scorers", "baselines", "evaluations"):
+        assert any(line.split()[1:2] == [kind] for line in lines if line.startswith("  usb")), kind
+    frozen = next(line for line in lines if line.strip().startswith("Frozen base"))
+    guided = next(line for line in lines if line.strip().startswith("PreferenceFlow "))
+    assert "/2 [" in frozen and "] %" in frozen and "/2 [" in guided
+    assert any(line.startswith("report:") and line.endswith("results.md") for line in lines)
+    assert "Svt[info]" in (quick_run / "usb" / "demos" / "stage.log").read_text()  # the encoders' banner went here
 
 
 def test_every_stage_produced_its_artifacts(quick_run):
@@ -95,5 +113,6 @@ def test_rerun_is_fully_cached(quick_run, tmp_path):
     proc = subprocess.run([str(BIN / "prefflow-bench"), "--preset=quick", f"--workdir={quick_run}",
                            "--stage=pairs"], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0
-    log = proc.stdout + proc.stderr
-    assert "building" not in log and log.count(": cached") >= 4
+    lines = [line.split() for line in (proc.stdout + proc.stderr).split("\n") if line.startswith("  usb")]
+    assert [line[1] for line in lines] == ["demos", "base", "takeovers", "pairs"]
+    assert all("cached" in line and "built" not in line for line in lines)

@@ -7,6 +7,7 @@ interruption resumes where it stopped. `run_benchmark` builds the tasks (in work
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import shutil
@@ -14,6 +15,7 @@ import signal
 import time
 from pathlib import Path
 
+from .console import Console, output_to
 from .parallel import build_tasks_in_parallel, exit_on_signal
 from .pipeline import Benchmark
 from .presets import Preset
@@ -81,11 +83,19 @@ def compute_summary(stage_seconds: dict[str, dict]) -> dict:
 
 
 def run_benchmark(preset: Preset, workdir: Path, docs: Path, *, stage: str = "report", jobs: int = 1,
-                  force: tuple[str, ...] = (), command: str = "prefflow-bench") -> Path | None:
+                  force: tuple[str, ...] = (), command: str = "prefflow-bench",
+                  console: Console | None = None) -> Path | None:
     """Build every stage up to `stage` for the preset's tasks; after the evaluations, write the report into `docs`.
 
-    Returns the report's path (None when stopped before the evaluations).
+    With a `console`, the terminal gets a line per task and stage kind and everything else goes to log files
+    (`<workdir>/bench.log`, each stage's `stage.log`). Returns the report's path (None when stopped before the
+    evaluations).
     """
+    workdir, docs = Path(workdir), Path(docs)
+
+    def logged():  # the run's own output (everything but the console's lines) in bench.log
+        return output_to(workdir / "bench.log") if console is not None else contextlib.nullcontext()
+
     until = "evaluations" if stage == "report" else stage
     started = time.time()
     previous_handler = signal.signal(signal.SIGTERM, exit_on_signal)  # `kill` ends the run via `finally`
@@ -93,16 +103,20 @@ def run_benchmark(preset: Preset, workdir: Path, docs: Path, *, stage: str = "re
     try:
         built_by_workers: dict[str, dict] = {}
         if jobs > 1:
-            built_by_workers = build_tasks_in_parallel(preset, workdir, force, until, jobs)
+            built_by_workers = build_tasks_in_parallel(preset, workdir, force, until, jobs, quiet=console is not None)
             force = ()  # the workers rebuilt the forced stages; below every stage is read from its cache
-        bench = Benchmark(preset, workdir, force=force)
+        # After workers (who reported their stages), every stage is read from the cache silently.
+        bench = Benchmark(preset, workdir, force=force, console=None if jobs > 1 else console)
         per_task = {}
-        for task in preset.tasks:
-            logger.info("=== task %s ===", task)
-            per_task[task] = run_task(bench, task, until)
+        with logged():
+            for task in preset.tasks:
+                logger.info("=== task %s ===", task)
+                per_task[task] = run_task(bench, task, until)
         for path, record in built_by_workers.items():
             bench.stage_seconds[path] = record
         finished = True
+        if console is not None:
+            console.finish()
     finally:  # an interrupted invocation is recorded too, so that the wall clock of a resumed run adds up
         invocations = record_invocation(workdir, {
             "command": command,
@@ -118,7 +132,6 @@ def run_benchmark(preset: Preset, workdir: Path, docs: Path, *, stage: str = "re
     results["compute"] = compute_summary(bench.stage_seconds)
     results["compute"]["invocations"] = [i for i in invocations  # the ones that cost time
                                          if i["stages_built"] or not i.get("finished", True)]
-    docs = Path(docs)
     (docs / "videos").mkdir(parents=True, exist_ok=True)
     copied = []
     for video in results["videos"]:  # small mp4s, kept beside the results so they can be committed
@@ -126,5 +139,32 @@ def run_benchmark(preset: Preset, workdir: Path, docs: Path, *, stage: str = "re
         shutil.copy(video, target)
         copied.append(target.relative_to(docs).as_posix())  # relative to the results folder
     results["videos"] = copied
-    write_report(results, docs / "results.md", docs / "results.json", docs / "figures", command)
+    with logged():
+        write_report(results, docs / "results.md", docs / "results.json", docs / "figures", command)
     return docs / "results.md"
+
+
+TABLE_I = {"frozen": "Frozen base", "interv_bc": "Intervention BC", "qgf": "QGF", "prefflow": "PreferenceFlow",
+           "rerank5": "PreferenceFlow, rerank 5"}
+
+
+def summary_lines(results: dict) -> list[str]:
+    """Table I as the terminal shows it at the end of a run: success and 95 % Wilson interval per task and method."""
+    from .stats import wilson_interval
+
+    tasks, methods = results["tasks"], results["methods"]
+    lines = [f"  {'method':<26}" + "".join(f"{t:>22}" for t in tasks)]
+    for key, label in TABLE_I.items():
+        if key not in methods:
+            continue
+        cells = []
+        for task in tasks:
+            info = methods[key].get(task)
+            if not info:
+                cells.append(f"{'—':>22}")
+                continue
+            k, n = int(info["successes"]), int(info["episodes"])
+            lo, hi = wilson_interval(k, n)
+            cells.append(f"{f'{k}/{n} [{100 * lo:.0f}, {100 * hi:.0f}] %':>22}")
+        lines.append(f"  {label:<26}" + "".join(cells))
+    return lines

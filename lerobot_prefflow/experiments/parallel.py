@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import signal
 from pathlib import Path
 
+from .console import Console, output_to
 from .pipeline import Benchmark
 from .presets import Preset
 from .protocol import run_task
@@ -41,7 +43,8 @@ def share_the_cores() -> int:
     return threads
 
 
-def build_task_in_worker(preset: Preset, workdir: Path, force: tuple[str, ...], task: str, until: str) -> dict:
+def build_task_in_worker(preset: Preset, workdir: Path, force: tuple[str, ...], task: str, until: str,
+                         quiet: bool = False) -> dict:
     """One task's stages in a `--jobs` worker process; the results stay in the stage caches.
 
     Many stages are small ops that a second thread barely speeds up: on 2 cores, two 300-step scorer trainings at one
@@ -60,9 +63,13 @@ def build_task_in_worker(preset: Preset, workdir: Path, force: tuple[str, ...], 
     if _running_tasks is not None:
         with _running_tasks.get_lock():
             _running_tasks.value += 1
+    console = Console(in_place=False) if quiet else None  # workers' lines interleave: no in-place updates
     try:
-        bench = Benchmark(preset, workdir, force=force, before_stage=share_the_cores)
-        run_task(bench, task, until, measure_latency_now=False)  # latency is measured later, with the cores free
+        with output_to(Path(workdir) / task / "worker.log") if quiet else contextlib.nullcontext():
+            bench = Benchmark(preset, workdir, force=force, before_stage=share_the_cores, console=console)
+            run_task(bench, task, until, measure_latency_now=False)  # latency later, with the cores free
+        if console is not None:
+            console.finish()
     finally:
         if _running_tasks is not None:
             with _running_tasks.get_lock():
@@ -70,7 +77,8 @@ def build_task_in_worker(preset: Preset, workdir: Path, force: tuple[str, ...], 
     return bench.stage_seconds
 
 
-def build_tasks_in_parallel(preset: Preset, workdir: Path, force: tuple[str, ...], until: str, jobs: int) -> dict:
+def build_tasks_in_parallel(preset: Preset, workdir: Path, force: tuple[str, ...], until: str, jobs: int,
+                            quiet: bool = False) -> dict:
     """Build every task's stages in `jobs` worker processes (a task per worker at a time); returns what they built."""
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -83,7 +91,7 @@ def build_tasks_in_parallel(preset: Preset, workdir: Path, force: tuple[str, ...
     failures = []
     with ProcessPoolExecutor(max_workers=jobs, mp_context=context, initializer=init_worker,
                              initargs=(running,)) as pool:
-        futures = {pool.submit(build_task_in_worker, preset, workdir, force, task, until): task
+        futures = {pool.submit(build_task_in_worker, preset, workdir, force, task, until, quiet): task
                    for task in preset.tasks}
         try:
             for future in as_completed(futures):

@@ -26,6 +26,7 @@ from pathlib import Path
 from lerobot_prefflow.package_data import config_file
 from lerobot_prefflow.sim import SIM_VERSION
 
+from .console import Console, output_to
 from .presets import Preset
 from .stages import StageResult, run_stage
 
@@ -101,8 +102,9 @@ class Benchmark:
     """Runs one preset in `workdir`; every stage can also be run alone through `run_stages`."""
 
     def __init__(self, preset: Preset, workdir: Path, force: tuple[str, ...] = (),
-                 before_stage: Callable[[], object] | None = None):
+                 before_stage: Callable[[], object] | None = None, console: Console | None = None):
         self.preset = preset
+        self.console = console  # set: each stage's output goes to its `stage.log`, a line per kind to the terminal
         self.workdir = Path(workdir).resolve()  # subprocesses run in other folders
         self.force = set(force)
         self.before_stage = before_stage  # e.g. a `--jobs` worker re-sharing the cores
@@ -113,7 +115,11 @@ class Benchmark:
         if self.before_stage is not None:
             self.before_stage()
         kind = re.sub(r"_w\d+$", "", name.split(":")[0])  # a later wave of rollouts is still rollouts
+        if self.console is not None:
+            build = _logged(build)
         result = run_stage(name, path, inputs, build, force=kind in self.force)
+        if self.console is not None:
+            self.console.stage(name, result.info.get("seconds") or 0.0, result.skipped)
         self.stage_seconds[str(result.path)] = {"stage": kind, "seconds": result.info.get("seconds"),
                                                 "cached": result.skipped}
         return result
@@ -349,6 +355,19 @@ class Benchmark:
 
         return self._stage(f"eval:{task}:{label}:{purpose}", self._task_dir(task) / "evals" / f"{label}_{purpose}_{tag}",
                            inputs, build)
+
+
+def _logged(build):
+    """`build` with everything it prints in `<stage folder>/stage.log` (kept beside a failed stage's files too)."""
+    def logged(tmp: Path) -> dict | None:
+        log = tmp / "stage.log"
+        try:
+            with output_to(log):
+                return build(tmp)
+        except Exception as err:
+            raise RuntimeError(f"{err}\n(the stage's output: {log})") from err
+
+    return logged
 
 
 def mean_grad_norm_per_flow_step(chunks: list) -> list[float] | None:

@@ -35,6 +35,8 @@ class Preset:
     # Evaluation episodes stepped together, one batched policy call per chunk (sim/evaluation.py): each episode
     # keeps its own noise seed, so outcomes match one-at-a-time evaluation; 2.8x faster at 10 on 2 cores.
     eval_batch_size: int = 10
+    # Minutes a run from nothing took on 2 CPU cores (the console's ETA); None: unknown.
+    expected_minutes: float | None = None
     extra: dict = field(default_factory=dict)
 
     def to_dict(self) -> dict:
@@ -47,6 +49,7 @@ PRESETS: dict[str, Preset] = {
         name="quick", tasks=("usb",), demos=4, base_steps=20, base_batch=8, takeover_episodes=4,
         failed_rollouts=2, scorer_steps=10, scorer_batch=8, bc_steps=5, val_episodes=1, eval_episodes=2,
         guidance_grid=(0.5, 2.0), data_sizes=(0, 2, 4), episode_length=60, gate_drift_after=20, latency_repeats=5,
+        expected_minutes=6,
     ),
     # The paper's protocol (50 demos, 50 takeover episodes, 50 trials per task and method). On 2 CPU cores, with
     # two tasks built at a time, seed 2 ran from nothing in 105 min (docs/results.md §0d), before QGF's rollouts
@@ -55,10 +58,10 @@ PRESETS: dict[str, Preset] = {
         name="paper", tasks=("ethernet", "usb", "sata", "charger"), demos=50, base_steps=1500, base_batch=32,
         takeover_episodes=50, failed_rollouts=50, scorer_steps=600, scorer_batch=32, bc_steps=400,
         val_episodes=20, eval_episodes=50, guidance_grid=(0.25, 0.5, 1.0, 2.0, 4.0),
-        data_sizes=(0, 10, 20, 30, 40, 50),
+        data_sizes=(0, 10, 20, 30, 40, 50), expected_minutes=117,  # seed 2, docs/results.md §0e
     ),
 }
 # Table I of the paper protocol only, on one task: what fits in about an hour on 2 CPU cores.
 PRESETS["main"] = Preset(**{**PRESETS["paper"].to_dict(), "name": "main", "tasks": ("usb",),
                             "ablations": False, "data_sizes": (0, 50),
-                            "val_episodes": 10})
+                            "val_episodes": 10, "expected_minutes": 60})

@@ -13,12 +13,14 @@ interruption resumes where it stopped.
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 import shlex
 import sys
 from pathlib import Path
 
-from ..experiments.bench import STAGES, run_benchmark
+from ..experiments.bench import STAGES, run_benchmark, summary_lines
+from ..experiments.console import Console
 from ..experiments.parallel import usable_cores
 from ..experiments.presets import PRESETS, Preset
 from ..sim.tasks import TASKS
@@ -46,6 +48,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--docs", type=Path, default=None,
                         help="where results.md, results.json and figures go (default: docs/paper/ for paper, "
                              "<workdir>/docs otherwise)")
+    parser.add_argument("--verbose", action="store_true",
+                        help="every log line on the terminal (default: a line per task and stage kind; the rest in "
+                             "<workdir>/bench.log and each stage's stage.log)")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s", force=True)
 
@@ -68,9 +73,28 @@ def main(argv: list[str] | None = None) -> int:
     force = tuple(s for s in args.force.split(",") if s)
     command = "prefflow-bench " + " ".join(shlex.quote(a) for a in (argv if argv is not None else sys.argv[1:]))
     docs = args.docs or (Path("docs") / run_name if preset.name == "paper" else workdir / "docs")
-    report = run_benchmark(preset, workdir, docs, stage=args.stage, jobs=jobs, force=force, command=command)
-    if report is not None:
-        print(f"results: {report}")
+    console = None if args.verbose else Console(preset.expected_minutes, in_place=None if jobs == 1 else False)
+    if console is not None:
+        eta = f", about {preset.expected_minutes:g} min on 2 CPU cores" if preset.expected_minutes else ""
+        console.print(f"prefflow-bench --preset={preset.name}: {', '.join(preset.tasks)}{eta}; stages cached in "
+                      f"{workdir}, logs in {workdir / 'bench.log'} and each stage's stage.log")
+    report = run_benchmark(preset, workdir, docs, stage=args.stage, jobs=jobs, force=force, command=command,
+                           console=console)
+    show = console.print if console is not None else print
+    if report is None:
+        show(f"stopped after stage {args.stage}; outputs in {workdir}")
+        return 0
+    results = json.loads(report.with_suffix(".json").read_text())
+    show("")
+    for line in summary_lines(results):
+        show(line)
+    show("")
+    show(f"report:  {report}")
+    show(f"figures: {report.parent / 'figures'}")
+    if results.get("videos"):
+        show(f"videos:  {report.parent / 'videos'} ({len(results['videos'])} files)")
+    show("next:    your own takeovers → pairs → scorer: see README §1–3 (prefflow-pairs, lerobot-train "
+         "--policy.type=prefflow)")
     return 0
 
 
