@@ -12,6 +12,20 @@ asks for the gradient of F(â0(x_t)) w.r.t. x_t through v (DPS-style; the step t
 Only the real action dims receive guidance, and by default only the first K steps; λ = 0 (or w_i = 0) returns v
 untouched, so the sampler is then bit-identical to pi05's. The loop itself is LeRobot's `euler_integrate`; this
 module only supplies its `denoise_fn`, plus the `posthoc` step on the finished chunk.
+
+Real-time chunking (RTC, `lerobot-rollout --inference.type=rtc`). `euler_integrate` wraps the `denoise_fn` in
+`RTCProcessor.denoise_step`, so with RTC each flow step's velocity is
+
+    v'' = v' − w_rtc(t)·(prev − (x_t − t·v'))·W        W: RTC's prefix weights (1 on [0, d), fading to 0 at h)
+
+— RTC corrects the *guided* velocity v' toward the previous chunk's leftover `prev` on the chunk's prefix (d =
+`inference_delay`, h = `execution_horizon`). Guidance, for its part, scores the window of actions that will actually
+be executed: steps [o, o + K) with o = d (`executed_offset`), because the RTC queue drops the first d actions of a
+new chunk (they were executed from the old chunk while this one was computed). Guidance and RTC therefore never
+pull on the same dropped steps: [0, d) belongs to RTC alone (pinned to `prev`, then discarded), and on [d, h) both
+act, RTC's pull fading out as guidance's window begins. A scorer trained with `prefflow-pairs --scored_offset=d`
+(human actions s+d … s+d+K−1 against base steps [d, d+K) sampled at frame s) matches that window. Without RTC
+(sync inference, or λ with no `inference_delay`) o = 0: the first K steps, the paper's window.
 """
 
 from __future__ import annotations
@@ -23,6 +37,7 @@ import torch
 from torch import Tensor
 
 from lerobot.policies.common.flow_matching import euler_integrate
+from lerobot.policies.rtc.modeling_rtc import RTCProcessor
 
 from .backbones.protocol import EncodedObservation, FlowBackbone
 from .guidance_schedule import GuidanceSchedule, step_index
@@ -53,6 +68,45 @@ class GuidanceStats:
     grad_norms: list[Tensor] = field(default_factory=list)  # per flow step, (B,)
     non_finite_steps: int = 0  # (sample, step) pairs left unguided because ∇F was not finite
     clipped_steps: int = 0  # (sample, step) pairs whose guidance norm was capped
+    scored_offset: int = 0  # o: the chunk steps [o, o + K) that were scored (the RTC delay; 0 without RTC)
+
+
+@dataclass(frozen=True)
+class RTCInputs:
+    """LeRobot's real-time-chunking arguments for one chunk, handed verbatim to `euler_integrate`.
+
+    `prev_chunk_left_over` is (T_prev, A) or (B, T_prev, A) in normalised action units (the unexecuted tail of the
+    previous chunk, as `lerobot-rollout`'s RTC queue keeps it); None on the first chunk (RTC then changes nothing).
+    """
+
+    processor: RTCProcessor | None = None
+    enabled: bool = False
+    inference_delay: int | None = None
+    prev_chunk_left_over: Tensor | None = None
+    execution_horizon: int | None = None
+
+    def integrate_kwargs(self, repeat: int = 1) -> dict:
+        """The keyword arguments of `euler_integrate`; `repeat` > 1 repeats a batched leftover for rerank's
+        candidates (row i → rows i·n … i·n+n−1, as `FlowBackbone.repeat` orders them)."""
+        prev = self.prev_chunk_left_over
+        if prev is not None and repeat > 1 and prev.dim() == 3 and prev.shape[0] > 1:
+            prev = prev.repeat_interleave(repeat, 0)
+        return {"rtc_processor": self.processor, "rtc_enabled": self.enabled and self.processor is not None,
+                "inference_delay": self.inference_delay, "prev_chunk_left_over": prev,
+                "execution_horizon": self.execution_horizon}
+
+
+NO_RTC = RTCInputs()
+
+
+def executed_offset(inference_delay: int | None, chunk_size: int, scored_steps: int) -> int:
+    """o: the first chunk step that will be executed, where guidance's K-step window starts.
+
+    LeRobot's RTC queue drops the first `inference_delay` actions of a new chunk (`ActionQueue.merge`), so those
+    are never executed; sync inference (no delay) executes from step 0. Clamped so that the window [o, o + K) fits
+    in the chunk.
+    """
+    return max(0, min(int(inference_delay or 0), chunk_size - scored_steps))
 
 
 def preference_gradient(
@@ -97,20 +151,22 @@ def guidance_step(grads: Tensor, weight: float | Tensor, max_norm: float | Tenso
 def guide_velocity(
     gradient: Callable[[Tensor], Tensor], x_t: Tensor, t: Tensor, v: Tensor, scored_steps: int, action_dim: int,
     guidance_weight: float | Tensor, max_guidance_norm: float | Tensor | None = None, normalize: bool = False,
+    offset: int = 0,
 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-    """One flow step's guidance: v' = v − λ·∇F(â0), â0 = x_t − t·v, on the first K steps and real dims only.
+    """One flow step's guidance: v' = v − λ·∇F(â0), â0 = x_t − t·v, on chunk steps [o, o + K) and real dims only.
 
-    `gradient(â0[:, :K, :A])` returns ∇F; v is a constant. λ is a scalar or one weight per real action dim (A,)
-    (the schedule's w_i already in it). See `guidance_step` for the normalisation, the finite check and the cap.
+    `gradient(â0[:, o:o+K, :A])` returns ∇F; v is a constant. λ is a scalar or one weight per real action dim (A,)
+    (the schedule's w_i already in it). o = `offset` (0: the first K steps; see `executed_offset`). See
+    `guidance_step` for the normalisation, the finite check and the cap.
 
     Returns:
         v' (B, H, padded_A), ‖∇F‖ per sample (NaN where not finite), finite (B,) and clipped (B,) flags.
     """
-    k, a = scored_steps, action_dim
-    clean = x_t[:, :k, :a] - t[:, None, None] * v[:, :k, :a]
+    window, a = slice(offset, offset + scored_steps), action_dim
+    clean = x_t[:, window, :a] - t[:, None, None] * v[:, window, :a]
     step, grad_norms, finite, clipped = guidance_step(gradient(clean), guidance_weight, max_guidance_norm, normalize)
     guided = v.clone()
-    guided[:, :k, :a] = v[:, :k, :a] - step.to(v.dtype)
+    guided[:, window, :a] = v[:, window, :a] - step.to(v.dtype)
     return guided, grad_norms, finite, clipped
 
 
@@ -120,8 +176,8 @@ class CompiledGuidance:
     On CPU, eager guidance runs the scorer's ~25 small ops, their backward and ~15 ops around them one by one, and
     that dispatch overhead, not arithmetic, is its cost (docs/benchmarks.md). One graph fuses all of it. λ and the
     norm cap enter as tensors, so changing them does not recompile; the first call per input shape compiles
-    (about 20 s on 2 CPU cores; needs a C++ compiler). Matches eager autograd to float precision
-    (tests/test_guidance.py).
+    (about 20 s on 2 CPU cores; needs a C++ compiler), and so does each new window offset (RTC's delay, a small
+    integer: a few compiles per session). Matches eager autograd to float precision (tests/test_guidance.py).
     """
 
     def __init__(self, scorer: Scorer):
@@ -133,23 +189,24 @@ class CompiledGuidance:
 
         score_gradient = grad(total_score)
 
-        def step(x_t, t, v, weight, max_norm, k: int, a: int, normalize: bool, context, context_mask, *kv_flat):
+        def step(x_t, t, v, weight, max_norm, k: int, a: int, normalize: bool, offset: int, context, context_mask,
+                 *kv_flat):
             return guide_velocity(lambda clean: score_gradient(clean, context, context_mask, *kv_flat),
-                                  x_t, t, v, k, a, weight, max_norm, normalize)
+                                  x_t, t, v, k, a, weight, max_norm, normalize, offset)
 
         self._step = torch.compile(step, dynamic=False, fullgraph=True)
 
     def __call__(self, x_t: Tensor, t: Tensor, v: Tensor, scored_steps: int, action_dim: int,
                  guidance_weight: float | Tensor, max_guidance_norm: float | None, context: Tensor,
                  context_mask: Tensor, keys_values: KeysValues | None,
-                 normalize: bool = False) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+                 normalize: bool = False, offset: int = 0) -> tuple[Tensor, Tensor, Tensor, Tensor]:
         kv_flat = [kv for pair in keys_values for kv in pair] if keys_values is not None else []
         with torch.inference_mode(False), torch.enable_grad():
             weight = torch.as_tensor(guidance_weight, dtype=v.dtype, device=v.device)
             # No cap is a cap at infinity: the scale is then exactly 1, so the step is unchanged.
             max_norm = torch.tensor(float("inf") if max_guidance_norm is None else max_guidance_norm,
                                     device=v.device)
-            return self._step(x_t, t, v, weight, max_norm, scored_steps, action_dim, normalize, context,
+            return self._step(x_t, t, v, weight, max_norm, scored_steps, action_dim, normalize, offset, context,
                               context_mask, *kv_flat)
 
 
@@ -169,15 +226,15 @@ class ScorerView:
         return preference_gradient(self.scorer, self.context, self.mask, actions, self.keys_values)
 
     def gradient_through_velocity(self, backbone: FlowBackbone, encoded: EncodedObservation, x_t: Tensor,
-                                  t: Tensor, scored_steps: int) -> tuple[Tensor, Tensor]:
-        """v(x_t, t) and ∇_{x_t} F(x_t − t·v(x_t, t)) on the real dims, (B, H, A): autograd through the frozen
-        velocity field (its parameters stay frozen; only x_t is differentiated)."""
-        k, a = scored_steps, backbone.action_dim
+                                  t: Tensor, scored_steps: int, offset: int = 0) -> tuple[Tensor, Tensor]:
+        """v(x_t, t) and ∇_{x_t} F(â0[:, o:o+K]), â0 = x_t − t·v(x_t, t), on the real dims, (B, H, A): autograd
+        through the frozen velocity field (its parameters stay frozen; only x_t is differentiated)."""
+        window, a = slice(offset, offset + scored_steps), backbone.action_dim
         with torch.inference_mode(False), torch.enable_grad():
             x = x_t.detach().clone().requires_grad_(True)
             t = t.detach().clone()
             v = backbone.velocity(encoded, x, t)
-            clean = x[:, :k, :a] - t[:, None, None] * v[:, :k, :a]
+            clean = x[:, window, :a] - t[:, None, None] * v[:, window, :a]
             score = self.scorer(self.context, self.mask, clean, keys_values=self.keys_values).sum()
             (grads,) = torch.autograd.grad(score, x)
         return v.detach(), grads[:, :, :a]
@@ -210,11 +267,13 @@ def make_guided_denoise_fn(
     stats: GuidanceStats | None = None,
     compiled: CompiledGuidance | None = None,
     view: ScorerView | None = None,
+    offset: int = 0,
 ) -> Callable[[Tensor, Tensor], Tensor]:
     """The `denoise_fn(x_t, t) → v'` that `euler_integrate` calls once per flow step of a `num_steps` sampler.
 
     Steps whose weight λ·w_i is 0 return the base's v untouched (and record NaN in `stats`). `compiled` (a
-    `CompiledGuidance` of this scorer) runs each clean-estimate step as one compiled graph.
+    `CompiledGuidance` of this scorer) runs each clean-estimate step as one compiled graph. `offset` o: the scored
+    window is chunk steps [o, o + K) (see the module docstring for RTC).
     """
     plain = lambda x_t, t: backbone.velocity(encoded, x_t, t)  # noqa: E731
     device = encoded.tokens.device
@@ -234,7 +293,7 @@ def make_guided_denoise_fn(
                 stats.grad_norms.append(torch.full((x_t.shape[0],), torch.nan))
             return plain(x_t, t)
         if guidance.through_velocity:
-            v, grads = view.gradient_through_velocity(backbone, encoded, x_t, t, k)
+            v, grads = view.gradient_through_velocity(backbone, encoded, x_t, t, k, offset)
             step, grad_norms, finite, clipped = guidance_step(grads, weight, guidance.max_norm, guidance.normalize)
             guided = v.clone()
             guided[:, :, :a] = v[:, :, :a] - step.to(v.dtype)
@@ -243,10 +302,10 @@ def make_guided_denoise_fn(
             if compiled is not None:
                 guided, grad_norms, finite, clipped = compiled(x_t, t, v, k, a, weight, guidance.max_norm,
                                                                view.context, view.mask, view.keys_values,
-                                                               guidance.normalize)
+                                                               guidance.normalize, offset)
             else:
                 guided, grad_norms, finite, clipped = guide_velocity(view.gradient, x_t, t, v, k, a, weight,
-                                                                     guidance.max_norm, guidance.normalize)
+                                                                     guidance.max_norm, guidance.normalize, offset)
         _record(stats, grad_norms, finite, clipped, capped)
         return guided
 
@@ -254,19 +313,19 @@ def make_guided_denoise_fn(
 
 
 def posthoc_step(view: ScorerView, chunk: Tensor, guidance: Guidance, action_dim: int,
-                 stats: GuidanceStats | None = None) -> Tensor:
-    """The finished chunk moved once along the preference gradient: a ← a + λ·∇F(a) on its first K steps.
+                 stats: GuidanceStats | None = None, offset: int = 0) -> Tensor:
+    """The finished chunk moved once along the preference gradient: a ← a + λ·∇F(a) on steps [o, o + K).
 
     This is what one-flow-step guidance amounts to (at T = 1, â0 + λ·∇F(â0)), as a step of its own after any
     sampler. The sign is +: here the action itself moves, not the velocity of a flow running toward t = 0.
     """
-    k = guidance.scored_steps
+    window = slice(offset, offset + guidance.scored_steps)
     weight = _dims_weight(guidance.weight, guidance, action_dim, chunk.device)
-    step, grad_norms, finite, clipped = guidance_step(view.gradient(chunk[:, :k, :action_dim]), weight,
+    step, grad_norms, finite, clipped = guidance_step(view.gradient(chunk[:, window, :action_dim]), weight,
                                                       guidance.max_norm, guidance.normalize)
     _record(stats, grad_norms, finite, clipped, guidance.max_norm is not None)
     moved = chunk.clone()
-    moved[:, :k, :action_dim] = chunk[:, :k, :action_dim] + step.to(chunk.dtype)
+    moved[:, window, :action_dim] = chunk[:, window, :action_dim] + step.to(chunk.dtype)
     return moved
 
 
@@ -279,17 +338,27 @@ def sample_guided_chunk(
     num_steps: int | None = None,
     stats: GuidanceStats | None = None,
     compiled: CompiledGuidance | None = None,
+    rtc: RTCInputs = NO_RTC,
+    offset: int = 0,
 ) -> Tensor:
-    """Sample one chunk per observation, (B, H, padded_A), in normalised action coordinates."""
+    """Sample one chunk per observation, (B, H, padded_A), in normalised action coordinates.
+
+    `rtc` goes to `euler_integrate` as is, so RTC wraps the guided velocity (module docstring); `offset` o places
+    the scored window at [o, o + K) (the policy passes `executed_offset(inference_delay)`). A `posthoc` schedule
+    moves the finished chunk after RTC's flow, on the same window.
+    """
     num_steps = num_steps or backbone.num_inference_steps
     if noise is None:
         noise = backbone.sample_noise(encoded.batch_size, encoded.tokens.device)
+    if stats is not None:
+        stats.scored_offset = offset
     view = ScorerView(scorer, encoded) if guidance.active else None
-    denoise_fn = make_guided_denoise_fn(backbone, encoded, scorer, guidance, num_steps, stats, compiled, view)
+    denoise_fn = make_guided_denoise_fn(backbone, encoded, scorer, guidance, num_steps, stats, compiled, view,
+                                        offset)
     with torch.no_grad():
-        chunk = euler_integrate(denoise_fn, noise, num_steps)
+        chunk = euler_integrate(denoise_fn, noise, num_steps, **rtc.integrate_kwargs())
     if guidance.active and guidance.schedule.posthoc:
-        chunk = posthoc_step(view, chunk, guidance, backbone.action_dim, stats)
+        chunk = posthoc_step(view, chunk, guidance, backbone.action_dim, stats, offset)
     return chunk
 
 
@@ -301,8 +370,12 @@ def rerank_chunks(
     scored_steps: int,
     noise: Tensor | None = None,
     num_steps: int | None = None,
+    rtc: RTCInputs = NO_RTC,
+    offset: int = 0,
 ) -> tuple[Tensor, Tensor]:
     """Sample N unguided candidates per observation in one batch and keep the highest-scoring one.
+
+    With `rtc` every candidate is sampled with RTC's correction; candidates are scored on steps [o, o + K).
 
     Returns:
         chunks (B, H, padded_A) and all candidate scores (B, N).
@@ -313,10 +386,12 @@ def rerank_chunks(
         noise = backbone.sample_noise(b * num_candidates, encoded.tokens.device)
     with torch.no_grad():
         candidates = euler_integrate(
-            lambda x_t, t: backbone.velocity(repeated, x_t, t), noise, num_steps or backbone.num_inference_steps
+            lambda x_t, t: backbone.velocity(repeated, x_t, t), noise, num_steps or backbone.num_inference_steps,
+            **rtc.integrate_kwargs(repeat=num_candidates),
         )
         context = scorer.project_context(repeated.tokens)
-        scores = scorer(context, repeated.mask, candidates[:, :scored_steps, : backbone.action_dim])
+        scores = scorer(context, repeated.mask,
+                        candidates[:, offset:offset + scored_steps, : backbone.action_dim])
     scores = scores.view(b, num_candidates)
     best = scores.argmax(dim=1)
     chunks = candidates.view(b, num_candidates, *candidates.shape[1:])[torch.arange(b), best]

@@ -25,6 +25,7 @@ from .card import card_values, push_dataset, render_card
 from .distributed import Distributed
 from .pairs_config import PairsConfig, PairsError, output_paths, validate_args
 from .plan import make_plan
+from .segments import find_cuts
 from .sources import Source
 from .windows import format_histogram
 from .work import WORK_FORMAT, open_work_folder, sample_units
@@ -39,6 +40,9 @@ def summary_table(stats: dict, scored_steps: int) -> str:
         ("  corrections-only", stats["corrections_only_episodes"]),
         ("  mixed (autonomous + takeover)", stats["mixed_episodes"]),
         ("  without any takeover frame", stats["episodes_without_takeover"]),
+        ("joins split (segments file / state jumps)", f"{stats.get('joins_split', 0)} "
+                                                      f"({stats.get('joins_from_segments_file', 0)} / "
+                                                      f"{stats.get('joins_from_state_jumps', 0)})"),
         ("takeover segments", stats["segments"]),
         ("takeover frames", stats["takeover_frames"]),
         (f"windows (K={scored_steps})", stats["windows"]),
@@ -85,17 +89,23 @@ def run(cfg: PairsConfig) -> dict:
     dist = Distributed()
     root, work = output_paths(cfg)
 
-    takeovers = Source(cfg.takeovers, "takeover", cfg.takeovers.intervention_key, needs_flag=True)
+    takeovers = Source(cfg.takeovers, "takeover", cfg.takeovers.intervention_key, needs_flag=True,
+                       read_states=cfg.takeovers.max_state_step is not None)
     demos = Source(cfg.demos, "demo") if cfg.demos.repo_id else None
     inputs = [takeovers.root] + ([demos.root] if demos else [])
     if _check_output_location(cfg, root.resolve(), work, [p.resolve() for p in inputs]):
         print(f"{root} is already complete; nothing to resume.")
         return {"output": str(root), "already_complete": True}
 
-    plan = make_plan(takeovers, demos, cfg.scored_steps, cfg.stride, cfg.demos.stride)
+    t = cfg.takeovers
+    cuts, join_counts = find_cuts(takeovers, t.segments_file, t.max_state_step, t.state_step_dims,
+                                  converting_subset=t.episodes is not None)
+    plan = make_plan(takeovers, demos, cfg.scored_steps, cfg.stride, cfg.demos.stride, cfg.scored_offset, cuts)
+    plan.stats.update(join_counts)
     if plan.stats["windows"] == 0:
         raise PairsError(
-            f"No complete window of K={cfg.scored_steps} consecutive takeover frames in `{takeovers.repo_id}` "
+            f"No complete window of --scored_offset + K = {cfg.scored_offset} + {cfg.scored_steps} consecutive "
+            f"takeover frames in `{takeovers.repo_id}` "
             f"({plan.stats['segments']} segments, flag `{takeovers.flag_key}`). Segment-length histogram:\n"
             f"{format_histogram(plan.stats['segment_lengths'], cfg.scored_steps)}\n"
             "Lower `--scored_steps` (and train with the same `--policy.scored_steps`) or record longer takeovers."
@@ -117,7 +127,10 @@ def run(cfg: PairsConfig) -> dict:
                                  "in the demos; they go into one dataset, so record them alike.")
     base = {**describe_base(sampler), "cameras": cameras}
     plan_record = {
-        "format": WORK_FORMAT, "scored_steps": cfg.scored_steps, "stride": cfg.stride, "seed": cfg.seed,
+        "format": WORK_FORMAT, "scored_steps": cfg.scored_steps, "scored_offset": cfg.scored_offset,
+        "stride": cfg.stride, "seed": cfg.seed, "segments_file": t.segments_file,
+        "max_state_step": t.max_state_step, "state_step_dims": t.state_step_dims,
+        "cuts": {str(e): c for e, c in cuts.items()},
         "batch_size": cfg.policy.batch_size, "intervention_key": takeovers.flag_key,
         "takeovers": takeovers.describe(), "demos": demos.describe() if demos else None,
         "demos_stride": cfg.demos.stride, "base": {k: base[k] for k in ("path", "revision", "fingerprint")},
@@ -155,5 +168,6 @@ def run(cfg: PairsConfig) -> dict:
     print(summary_table(stats, cfg.scored_steps))
     print(f"pairs dataset: {root}" + (f"  (pushed to {url})" if url else ""))
     print(f"train: lerobot-train --policy.type=prefflow --policy.base_path={cfg.policy.path} "
-          f"--dataset.repo_id={cfg.output.repo_id} --dataset.root={root} --policy.scored_steps={cfg.scored_steps} ...")
+          f"--dataset.repo_id={cfg.output.repo_id} --dataset.root={root} --policy.scored_steps={cfg.scored_steps} "
+          f"--policy.scored_offset={cfg.scored_offset} ...")
     return {"output": str(root), "stats": stats, "url": url, **timing}

@@ -22,6 +22,14 @@ class TakeoverArgs:
     # Per-frame takeover flag. Default: `intervention` (lerobot-rollout DAgger) or
     # `complementary_info.is_intervention` (HIL-SERL), whichever the dataset has.
     intervention_key: str | None = None
+    # Joins (two corrections recorded as one unbroken run of flagged frames, data/segments.py): a JSON-lines file
+    # of segment boundaries, `{"episode": e, "cuts": [frame, ...]}` per line, or the simulated human's
+    # `<--teleop.link_dir>/human.jsonl`.
+    segments_file: str | None = None
+    # Also cut a run where `observation.state` moves by more than this between consecutive frames (max over
+    # `state_step_dims`, default all dims): a step no control step can make, e.g. an unrecorded follower slide.
+    max_state_step: float | None = None
+    state_step_dims: list[int] | None = None
 
 
 @dataclass
@@ -69,6 +77,10 @@ class PairsConfig:
     output: OutputArgs = field(default_factory=OutputArgs)
     # K: window length = the number of scored action steps (train with the same `--policy.scored_steps`).
     scored_steps: int = 10
+    # d: pair the human actions s+d … s+d+K−1 with base steps [d, d+K) sampled at the observation of frame s (the
+    # window of a chunk the RTC queue executes when inference takes d control steps; 0 = the first K steps). Train
+    # with the same `--policy.scored_offset`; it is recorded in meta/prefflow_pairs.json and checked there.
+    scored_offset: int = 0
     # Window stride inside a takeover segment.
     stride: int = 1
     # Base seed of the robot chunks' noise; each pair's seed derives from (seed, episode, frame).
@@ -92,6 +104,13 @@ def validate_args(cfg: PairsConfig) -> None:
         raise PairsError("Name the output dataset: `--output.repo_id=<user/pairs_x>` [`--output.root=<folder>`].")
     if cfg.scored_steps <= 0 or cfg.stride <= 0 or cfg.demos.stride <= 0 or cfg.policy.batch_size <= 0:
         raise PairsError("`--scored_steps`, `--stride`, `--demos.stride` and `--policy.batch_size` must be > 0.")
+    if cfg.scored_offset < 0:
+        raise PairsError(f"`--scored_offset` must be ≥ 0 (a number of control steps), got {cfg.scored_offset}.")
+    if cfg.takeovers.max_state_step is not None and cfg.takeovers.max_state_step <= 0:
+        raise PairsError(f"`--takeovers.max_state_step` must be > 0 (state units per frame), got "
+                         f"{cfg.takeovers.max_state_step}.")
+    if cfg.takeovers.segments_file and not Path(cfg.takeovers.segments_file).is_file():
+        raise PairsError(f"`--takeovers.segments_file={cfg.takeovers.segments_file}` does not exist.")
     if cfg.resume and cfg.overwrite:
         raise PairsError("Pass either `--resume` (continue) or `--overwrite` (start over), not both.")
 

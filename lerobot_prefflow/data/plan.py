@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from .segments import split_segment
 from .sources import Source
 from .windows import Segment, anchor_starts, segment_windows, takeover_segments
 
@@ -28,29 +29,37 @@ class Plan:
     stats: dict
 
 
-def make_plan(takeovers: Source, demos: Source | None, scored_steps: int, stride: int, demo_stride: int) -> Plan:
-    """Every complete K-frame window of every takeover segment, and every demo frame with a complete K-step chunk."""
+def make_plan(takeovers: Source, demos: Source | None, scored_steps: int, stride: int, demo_stride: int,
+              scored_offset: int = 0, cuts: dict[int, list[int]] | None = None) -> Plan:
+    """Every complete window of every takeover segment, and every demo frame with a complete chunk.
+
+    A window starting at frame s spans frames [s, s + d + K) (d = `scored_offset`): the observation at s and the K
+    actions from s + d. Runs of flagged frames are first cut at `cuts` (joins, see `segments.py`).
+    """
+    span = scored_offset + scored_steps
+    cuts = cuts or {}
     units, segments = [], {}
     n_corr_only = n_mixed = n_autonomous = 0
     short = []
     for ep in takeovers.episodes:
-        segs = takeover_segments(ep.flags)
+        runs = takeover_segments(ep.flags)
+        segs = [part for run in runs for part in split_segment(run, cuts.get(ep.episode, []))]
         segments[ep.episode] = segs
         if not segs:
             n_autonomous += 1
-        elif len(segs) == 1 and segs[0].length == len(ep.flags):
+        elif len(runs) == 1 and runs[0].length == len(ep.flags):
             n_corr_only += 1
         else:
             n_mixed += 1
-        starts = [w for s in segs for w in segment_windows(s, scored_steps, stride)]
-        short += [s for s in segs if s.length < scored_steps]
+        starts = [w for s in segs for w in segment_windows(s, span, stride)]
+        short += [s for s in segs if s.length < span]
         if starts:
             units.append(Unit(ep.episode, starts))
     anchors = {}
     demo_short = 0
     if demos is not None:
         for ep in demos.episodes:
-            a = anchor_starts(len(ep.frames), scored_steps, demo_stride)
+            a = anchor_starts(len(ep.frames), span, demo_stride)
             if a:
                 anchors[ep.episode] = a
             else:

@@ -127,12 +127,15 @@ class RobotChunkSampler:
         return batch
 
     @torch.no_grad()
-    def sample(self, items: Sequence[dict], seeds: Sequence[int], k: int, camera_keys: Sequence[str]) -> np.ndarray:
-        if k > self.chunk_size:
-            raise ValueError(f"K={k} exceeds the base's chunk_size={self.chunk_size}; use `--scored_steps` ≤ {self.chunk_size}.")
+    def sample(self, items: Sequence[dict], seeds: Sequence[int], k: int, camera_keys: Sequence[str],
+               offset: int = 0) -> np.ndarray:
+        """Steps [offset, offset + k) of one seeded base chunk per item, (B, k, A) in action units."""
+        if offset + k > self.chunk_size:
+            raise ValueError(f"`--scored_offset` + K = {offset} + {k} exceeds the base's chunk_size={self.chunk_size}; "
+                             f"use `--scored_offset` + `--scored_steps` ≤ {self.chunk_size}.")
         batch = self.preprocessor(self.present(items, camera_keys))
         noise = seeded_noise(seeds, self.chunk_size, self.max_action_dim).to(self.device)
-        actions = self.policy.predict_action_chunk(batch, noise=noise)[:, :k]
+        actions = self.policy.predict_action_chunk(batch, noise=noise)[:, offset:offset + k]
         actions = self.postprocessor(actions)
         return actions.detach().to("cpu", torch.float32).numpy()
 

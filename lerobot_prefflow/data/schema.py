@@ -72,3 +72,30 @@ def check_pairs_features(features: dict, scored_steps: int, action_dim: int) -> 
                 "Re-run prefflow-pairs with the same base and `--scored_steps` ≥ `--policy.scored_steps`, or lower "
                 "`--policy.scored_steps`."
             )
+
+
+PAIRS_META = "meta/prefflow_pairs.json"  # written by prefflow-pairs: its settings ("plan"), base and counts
+
+
+def pairs_offset(root) -> int:
+    """The `--scored_offset` a pairs dataset was converted with (0 when its metadata does not say: datasets made
+    before the option existed, and synthetic ones, used the first K steps)."""
+    import json
+    from pathlib import Path
+
+    path = Path(root) / PAIRS_META
+    if not path.is_file():
+        return 0
+    return int(json.loads(path.read_text()).get("plan", {}).get("scored_offset", 0))
+
+
+def check_pairs_offset(root, scored_offset: int) -> None:
+    """Refuse to train a scorer for one chunk window on pairs converted for another."""
+    converted = pairs_offset(root)
+    if converted != scored_offset:
+        raise ValueError(
+            f"The pairs dataset at {root} was converted with `--scored_offset={converted}` (robot chunks are base "
+            f"steps [{converted}, {converted}+K)), but the policy has `scored_offset={scored_offset}`. Train with "
+            f"`--policy.scored_offset={converted}`, or convert again with `prefflow-pairs --scored_offset="
+            f"{scored_offset}`."
+        )

@@ -21,12 +21,14 @@ class EpisodeRows:
     frames: np.ndarray  # frame_index of each row
     actions: np.ndarray  # (T, A) float32
     flags: np.ndarray | None = None  # (T,) bool, takeovers only
+    states: np.ndarray | None = None  # (T, S) float32 `observation.state`, when asked for (join detection)
 
 
 class Source:
     """One input dataset, opened read-only as lerobot-train opens it (`return_uint8=True`)."""
 
-    def __init__(self, args, what: str, intervention_key: str | None = None, needs_flag: bool = False):
+    def __init__(self, args, what: str, intervention_key: str | None = None, needs_flag: bool = False,
+                 read_states: bool = False):
         from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
         self.what = what
@@ -43,6 +45,10 @@ class Source:
         self.fps = int(self.meta.fps)
         self.root = Path(self.ds.root)
         self.flag_key = self._find_flag_key(intervention_key) if needs_flag else None
+        if read_states and "observation.state" not in self.features:
+            raise PairsError(f"The {what} dataset `{self.repo_id}` has no `observation.state`, so state jumps "
+                             "cannot mark joins; drop `--takeovers.max_state_step`.")
+        self.read_states = read_states
         self.episodes = self._read_episodes()
 
     def _find_flag_key(self, requested: str | None) -> str:
@@ -66,6 +72,7 @@ class Source:
         import torch
 
         cols = ["episode_index", "frame_index", "action"] + ([self.flag_key] if self.flag_key else [])
+        cols += ["observation.state"] if self.read_states else []
         table = self.ds.hf_dataset.select_columns(cols)[:]
 
         def arr(col):
@@ -78,6 +85,7 @@ class Source:
         fr = arr("frame_index").reshape(-1).astype(np.int64)
         actions = arr("action").astype(np.float32)
         flags = intervention_mask(arr(self.flag_key)) if self.flag_key else None
+        states = arr("observation.state").astype(np.float32) if self.read_states else None
         out = []
         for e in np.unique(ep):
             rows = np.flatnonzero(ep == e)
@@ -86,7 +94,8 @@ class Source:
             if not np.array_equal(frames, np.arange(len(frames))):
                 raise PairsError(f"Episode {int(e)} of `{self.repo_id}` has non-contiguous frame indices; the "
                                  "dataset is damaged (re-record or repair it with lerobot-edit-dataset).")
-            out.append(EpisodeRows(int(e), rows, frames, actions[rows], flags[rows] if flags is not None else None))
+            out.append(EpisodeRows(int(e), rows, frames, actions[rows], flags[rows] if flags is not None else None,
+                                   states[rows] if states is not None else None))
         return out
 
     def item(self, row: int, episode: int, frame: int) -> dict:

@@ -74,7 +74,7 @@ def sample_units(cfg: PairsConfig, takeovers: Source, units: Sequence[Unit], wor
     """Sample the robot chunks of `units` (this process's shard) and save one file per episode."""
     from tqdm import tqdm
 
-    k = cfg.scored_steps
+    k, d = cfg.scored_steps, cfg.scored_offset
     by_episode = {ep.episode: ep for ep in takeovers.episodes}
     todo = [u for u in units if load_unit(work, u) is None]
     total = sum(len(u.starts) for u in todo)
@@ -87,12 +87,12 @@ def sample_units(cfg: PairsConfig, takeovers: Source, units: Sequence[Unit], wor
         ep = by_episode[unit.episode]
         seeds = np.array([pair_seed(cfg.seed, unit.episode, s) for s in unit.starts], dtype=np.int64)
         robot = np.zeros((len(unit.starts), k, sampler.action_dim), dtype=np.float32)
-        human = np.stack([chunk_at(ep.actions, s, k) for s in unit.starts])
+        human = np.stack([chunk_at(ep.actions, s + d, k) for s in unit.starts])  # executed from frame s + d
         bs = max(1, int(cfg.policy.batch_size))
         for b0 in range(0, len(unit.starts), bs):
             starts = unit.starts[b0:b0 + bs]
             items = [takeovers.item(ep.rows[s], unit.episode, s) for s in starts]
-            robot[b0:b0 + len(starts)] = sampler.sample(items, seeds[b0:b0 + len(starts)], k, cameras)
+            robot[b0:b0 + len(starts)] = sampler.sample(items, seeds[b0:b0 + len(starts)], k, cameras, d)
             bar.update(len(starts))
         write_npz(unit_file(work, unit), starts=np.asarray(unit.starts, dtype=np.int64), seeds=seeds, human=human,
                   robot=robot)

@@ -155,7 +155,8 @@ def _write_episodes(cfg, takeovers, demos, plan, work, cameras, action_dim, feat
             ep = demo_eps[episode]
             for s in starts:
                 item = demos.item(ep.rows[s], episode, s)
-                ds.add_frame(_frame(item, cameras, features, chunk_at(ep.actions, s, cfg.scored_steps), zeros,
+                expert = chunk_at(ep.actions, s + cfg.scored_offset, cfg.scored_steps)
+                ds.add_frame(_frame(item, cameras, features, expert, zeros,
                                     ROLE_ANCHOR, -1, episode, s))
                 bar.update(1)
             ds.save_episode()

@@ -9,6 +9,7 @@ from typing import Literal
 
 from lerobot.configs import NormalizationMode, PreTrainedConfig
 from lerobot.optim import AdamWConfig, CosineDecayWithWarmupSchedulerConfig
+from lerobot.policies.rtc.configuration_rtc import RTCConfig
 
 from ...backbones.protocol import FEATURE_SOURCES, FeatureSource
 from ...guidance_schedule import SCHEDULES, GuidanceSchedule
@@ -32,6 +33,12 @@ class PrefflowConfig(PreTrainedConfig):
 
     # --- Scorer F(s, a[0:K]) ---------------------------------------------------------------------------------
     scored_steps: int = 10  # K
+    # The chunk window the scorer was trained on: steps [scored_offset, scored_offset + K) of a base chunk sampled
+    # at the window's first frame (`prefflow-pairs --scored_offset`; 0 = the first K steps). lerobot-train refuses
+    # a pairs dataset converted with another offset. At inference the scored window starts at RTC's
+    # `inference_delay` (the first action the RTC queue executes; 0 in sync inference), and a delay other than
+    # this offset is logged once per value (lerobot_prefflow/guidance.py, "Real-time chunking").
+    scored_offset: int = 0
     scorer_width: int = 128
     scorer_heads: int = 4
     scorer_layers: int = 1
@@ -80,6 +87,9 @@ class PrefflowConfig(PreTrainedConfig):
     # compiler.
     compile_guidance: bool = False
     n_action_steps: int = 10  # actions executed per chunk before replanning
+    # Real-time chunking, as on PI05Config: `lerobot-rollout --inference.type=rtc` sets it (its `--inference.rtc.*`)
+    # and calls `init_rtc_processor()`; None in sync inference and lerobot-eval.
+    rtc_config: RTCConfig | None = None
 
     # --- Training --------------------------------------------------------------------------------------------
     # Encode every training frame with the frozen base once and reuse it (see lerobot_prefflow.feature_cache):
@@ -116,7 +126,7 @@ class PrefflowConfig(PreTrainedConfig):
             if value <= 0:
                 raise ValueError(f"prefflow: `{name}` must be > 0, got {value}.")
         non_negative = {
-            "grad_cap": self.grad_cap, "lambda_cap": self.lambda_cap, "lambda_zero": self.lambda_zero,
+            "scored_offset": self.scored_offset, "grad_cap": self.grad_cap, "lambda_cap": self.lambda_cap, "lambda_zero": self.lambda_zero,
             "anchor_noise_std": self.anchor_noise_std, "guidance_weight": self.guidance_weight,
         }
         for name, value in non_negative.items():

@@ -19,6 +19,7 @@ from torch import Tensor
 
 from lerobot.policies.common.flow_matching import euler_integrate
 from lerobot.policies.pretrained import PreTrainedPolicy, T
+from lerobot.policies.rtc.modeling_rtc import RTCProcessor
 from lerobot.utils.constants import ACTION
 
 from ...backbones.pi05 import PI05Backbone
@@ -39,9 +40,18 @@ from ...data.schema import (
     ROLE_OUTCOME,
     ROLE_PAIR,
     check_pairs_features,
+    check_pairs_offset,
 )
 from ...feature_cache import stop_decoding_videos
-from ...guidance import CompiledGuidance, Guidance, GuidanceStats, rerank_chunks, sample_guided_chunk
+from ...guidance import (
+    CompiledGuidance,
+    Guidance,
+    GuidanceStats,
+    RTCInputs,
+    executed_offset,
+    rerank_chunks,
+    sample_guided_chunk,
+)
 from ...losses import (
     bradley_terry_loss,
     gradient_cap_loss,
@@ -108,10 +118,11 @@ class PrefflowPolicy(PrefflowHubMixin, PreTrainedPolicy):
 
         # 2. Shapes agree between the config, the base and the data.
         k, action_dim = config.scored_steps, self.backbone.action_dim
-        if k > self.backbone.chunk_size:
+        if config.scored_offset + k > self.backbone.chunk_size:
             raise ValueError(
-                f"prefflow: `scored_steps` (K={k}) is larger than the base's chunk ({self.backbone.chunk_size} steps). "
-                f"Use K ≤ {self.backbone.chunk_size}."
+                f"prefflow: the scored window [scored_offset, scored_offset + K) = [{config.scored_offset}, "
+                f"{config.scored_offset + k}) is larger than the base's chunk ({self.backbone.chunk_size} steps). "
+                f"Use scored_offset + K ≤ {self.backbone.chunk_size}."
             )
         if config.n_action_steps > self.backbone.chunk_size:
             raise ValueError(
@@ -125,6 +136,7 @@ class PrefflowPolicy(PrefflowHubMixin, PreTrainedPolicy):
             )
         if dataset_meta is not None:
             check_pairs_features(dataset_meta.features, k, action_dim)
+            check_pairs_offset(Path(dataset_meta.root), config.scored_offset)
         steps = config.num_inference_steps or self.backbone.num_inference_steps
         try:
             config.guidance_schedule_spec().check(steps)
@@ -149,6 +161,8 @@ class PrefflowPolicy(PrefflowHubMixin, PreTrainedPolicy):
         self.last_guidance_stats: GuidanceStats | None = None  # the latest guided chunk's
         self._guidance_log: list[GuidanceStats] | None = None
         self._feature_cache = None
+        self._offsets_warned: set[int] = set()
+        self.init_rtc_processor()
         if config.use_feature_cache and dataset_meta is not None:
             self._feature_cache = self._open_feature_cache(resolved, fingerprint, dataset_meta)
             if self._feature_cache.covers(dataset_meta):  # lerobot-train's dataset reads with this metadata
@@ -208,6 +222,32 @@ class PrefflowPolicy(PrefflowHubMixin, PreTrainedPolicy):
 
     def reset(self):
         self._action_queue = deque(maxlen=self.config.n_action_steps)
+
+    # ---------------------------------------------------------------------------------- real-time chunking
+    def supports_rtc(self) -> bool:
+        return True
+
+    def init_rtc_processor(self) -> None:
+        """Build the RTC processor from `config.rtc_config` (as `PI05Policy.init_rtc_processor`); lerobot-rollout
+        calls it after setting the config for `--inference.type=rtc`."""
+        self.rtc_processor = RTCProcessor(self.config.rtc_config) if self.config.rtc_config is not None else None
+
+    def _rtc_enabled(self) -> bool:
+        return self.config.rtc_config is not None and self.config.rtc_config.enabled
+
+    def _scored_offset(self, inference_delay: int | None) -> int:
+        """Where the guided window starts: the first action that will be executed (see guidance.py)."""
+        offset = executed_offset(inference_delay if self._rtc_enabled() else None, self.backbone.chunk_size,
+                                 self.config.scored_steps)
+        if offset != self.config.scored_offset and offset not in self._offsets_warned:
+            self._offsets_warned.add(offset)
+            logger.warning(
+                "prefflow: guiding chunk steps [%d, %d) (RTC inference_delay %s), but the scorer was trained on "
+                "steps [%d, %d) (scored_offset). If the delay is typical, convert the takeovers again with "
+                "`prefflow-pairs --scored_offset=%d` and retrain.", offset, offset + self.config.scored_steps,
+                inference_delay, self.config.scored_offset, self.config.scored_offset + self.config.scored_steps,
+                offset)
+        return offset
 
     # ----------------------------------------------------------------------------------------------------------
     def score_batch(self, batch: dict[str, Tensor], *, create_graph: bool, flip_labels: bool, use_cache: bool,
@@ -341,28 +381,38 @@ class PrefflowPolicy(PrefflowHubMixin, PreTrainedPolicy):
 
     # ----------------------------------------------------------------------------------------------------------
     @torch.no_grad()
-    def predict_action_chunk(self, batch: dict[str, Tensor], noise: Tensor | None = None, **kwargs) -> Tensor:
+    def predict_action_chunk(self, batch: dict[str, Tensor], noise: Tensor | None = None,
+                             inference_delay: int | None = None, prev_chunk_left_over: Tensor | None = None,
+                             execution_horizon: int | None = None, **kwargs) -> Tensor:
         """A chunk (B, H, A) in normalised action coordinates, per `inference_mode`.
 
         `noise` (B, H, padded A) fixes the initial sample; with the same noise and `guidance_weight=0` the result is
-        bit-identical to the base's `predict_action_chunk`.
+        bit-identical to the base's `predict_action_chunk`, with or without RTC. The RTC arguments are those
+        `lerobot-rollout --inference.type=rtc` passes (`inference_delay`, `prev_chunk_left_over`: the previous
+        chunk's unexecuted normalised actions); they act only when `config.rtc_config` is enabled, and go to
+        LeRobot's `euler_integrate` exactly as pi05 passes them. RTC then corrects the guided velocity, and the
+        scored window starts at `inference_delay` (guidance.py, "Real-time chunking").
         """
         self.eval()
         cfg = self.config
         steps = cfg.num_inference_steps or self.backbone.num_inference_steps
+        rtc = RTCInputs(self.rtc_processor, self._rtc_enabled(), inference_delay, prev_chunk_left_over,
+                        execution_horizon)
+        offset = self._scored_offset(inference_delay) if cfg.inference_mode != "base" else 0
         encoded = self.backbone.encode(batch)
         if cfg.inference_mode == "rerank":
             chunk, _ = rerank_chunks(self.backbone, encoded, self.scorer, cfg.rerank_candidates, cfg.scored_steps,
-                                     noise=noise, num_steps=steps)
+                                     noise=noise, num_steps=steps, rtc=rtc, offset=offset)
         elif cfg.inference_mode == "base":
             if noise is None:
                 noise = self.backbone.sample_noise(encoded.batch_size, encoded.tokens.device)
-            chunk = euler_integrate(lambda x_t, t: self.backbone.velocity(encoded, x_t, t), noise, steps)
+            chunk = euler_integrate(lambda x_t, t: self.backbone.velocity(encoded, x_t, t), noise, steps,
+                                    **rtc.integrate_kwargs())
         else:
             self.last_guidance_stats = GuidanceStats()
             chunk = sample_guided_chunk(self.backbone, encoded, self.scorer, self.guidance(), noise=noise,
                                         num_steps=steps, stats=self.last_guidance_stats,
-                                        compiled=self._compiled_guidance())
+                                        compiled=self._compiled_guidance(), rtc=rtc, offset=offset)
             if self._guidance_log is not None:
                 self._guidance_log.append(self.last_guidance_stats)
             if self.last_guidance_stats.non_finite_steps:
@@ -397,6 +447,10 @@ class PrefflowPolicy(PrefflowHubMixin, PreTrainedPolicy):
     @torch.no_grad()
     def select_action(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
         """Execute `n_action_steps` of each chunk, then replan from a new observation."""
+        if self._rtc_enabled():
+            raise ValueError("prefflow: RTC is enabled (`rtc_config`), but select_action executes whole chunks "
+                             "without it. Use `predict_action_chunk` with RTC's arguments (lerobot-rollout "
+                             "--inference.type=rtc does), or set `rtc_config` to null.")
         self.eval()
         if len(self._action_queue) == 0:
             actions = self.predict_action_chunk(batch)[:, : self.config.n_action_steps]
