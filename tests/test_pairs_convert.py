@@ -332,3 +332,106 @@ def test_help_lists_the_flags(capsys):
     for flag in ("--takeovers.repo_id", "--takeovers.intervention_key", "--demos.stride", "--policy.path",
                  "--output.push_to_hub", "--resume", "--overwrite", "--scored_steps"):
         assert flag in text
+
+
+# ------------------------------------------------------------------------------------------------------------------
+# The executed window (--scored_offset) and joins (--takeovers.segments_file, --takeovers.max_state_step)
+# ------------------------------------------------------------------------------------------------------------------
+def test_scored_offset_pairs_the_executed_actions_with_the_same_steps_of_the_base_sample(data, first, tmp_path):
+    from lerobot_prefflow.data.schema import pairs_offset
+
+    d = 2
+    out = tmp_path / "offset"
+    res = run(prefflow_pairs.parse_args(args(data, out, f"--scored_offset={d}")))
+    df = table(out)
+    role = col(df, ROLE).reshape(-1)
+    ep, fr = col(df, SOURCE_EPISODE).reshape(-1), col(df, SOURCE_FRAME).reshape(-1)
+    pairs = role == 1.0
+    # windows need d + K = 12 flagged frames: [3, 15) of episode 0 and [0, 13) of episode 1
+    assert list(zip(ep[pairs].tolist(), fr[pairs].tolist(), strict=True)) == [(0, 3), (1, 0), (1, 1)]
+    assert list(zip(ep[~pairs].tolist(), fr[~pairs].tolist(), strict=True)) == [(0, 0)]  # demo 0 has 12 frames
+    human = col(df, HUMAN_CHUNK)
+    frames = fr[:, None] + d + np.arange(K)[None]  # the actions executed from frame s + d
+    expected = (ep[:, None, None] + frames[..., None] / 1000 + np.arange(4)[None, None] / 10).astype(np.float32)
+    assert np.array_equal(human, expected)
+    # Same seed, same observation: base steps [d, d + K) overlap the offset-0 run's steps [0, K) on [d, K).
+    ref = table(first[0])
+    ref_key = list(zip(col(ref, SOURCE_EPISODE).reshape(-1).tolist(), col(ref, SOURCE_FRAME).reshape(-1).tolist(),
+                       col(ref, ROLE).reshape(-1).tolist(), strict=True))
+    for row in np.flatnonzero(pairs):
+        old = ref_key.index((int(ep[row]), int(fr[row]), 1.0))
+        np.testing.assert_allclose(col(df, ROBOT_CHUNK)[row][:K - d], col(ref, ROBOT_CHUNK)[old][d:], atol=1e-5)
+    assert pairs_offset(out) == d and res["stats"]["windows"] == 3
+
+
+@pytest.fixture(scope="module")
+def joined(tmp_path_factory):
+    """Episode 0: one run of 25 flagged frames [2, 27) that is two corrections joined at frame 14 (the state jumps
+    there by 0.05, against steps of 0.001); a jump at frame 1 lies in autonomous frames. Episode 1: 12 frames,
+    no join."""
+    d = tmp_path_factory.mktemp("joined")
+    states = [np.cumsum(np.full((29, 10), 0.001), axis=0), np.cumsum(np.full((12, 10), 0.001), axis=0)]
+    states[0][14:, 3] += 0.05
+    states[0][1:, 0] += 0.05
+    write_takeover_dataset(d / "joined", [[F] * 2 + [T] * 25 + [F] * 2, [T] * 12], repo_id="local/rollout_joined",
+                           states_per_episode=states, use_videos=False)
+    return d / "joined"
+
+
+def joined_args(data, joined, out, *extra):
+    return ["--takeovers.repo_id=local/rollout_joined", f"--takeovers.root={joined}", f"--policy.path={data / 'base'}",
+            "--policy.device=cpu", "--output.repo_id=local/pairs_joined", f"--output.root={out}", "--progress=false",
+            *extra]
+
+
+def windows_of(out: Path) -> list[tuple[int, int]]:
+    df = table(out)
+    return list(zip(col(df, SOURCE_EPISODE).reshape(-1).tolist(), col(df, SOURCE_FRAME).reshape(-1).tolist(),
+                    strict=True))
+
+
+UNSPLIT = [(0, s) for s in range(2, 18)] + [(1, 0), (1, 1), (1, 2)]
+SPLIT = [(0, 2), (0, 3), (0, 4), (0, 14), (0, 15), (0, 16), (0, 17), (1, 0), (1, 1), (1, 2)]
+
+
+def test_joins_are_split_by_state_jumps_and_by_a_segments_file(data, joined, tmp_path):
+    res = run(prefflow_pairs.parse_args(joined_args(data, joined, tmp_path / "plain")))
+    assert windows_of(tmp_path / "plain") == UNSPLIT and res["stats"]["joins_split"] == 0
+    res = run(prefflow_pairs.parse_args(joined_args(data, joined, tmp_path / "jumps",
+                                                    "--takeovers.max_state_step=0.01")))
+    assert windows_of(tmp_path / "jumps") == SPLIT
+    assert (res["stats"]["joins_from_state_jumps"], res["stats"]["segment_lengths"]) == (1, [12, 13, 12])
+    sidecar = tmp_path / "segments.jsonl"
+    sidecar.write_text('{"episode": 0, "cuts": [14]}\n')
+    res = run(prefflow_pairs.parse_args(joined_args(data, joined, tmp_path / "file",
+                                                    f"--takeovers.segments_file={sidecar}")))
+    assert windows_of(tmp_path / "file") == SPLIT and res["stats"]["joins_from_segments_file"] == 1
+    plan = json.loads((tmp_path / "file" / "meta" / "prefflow_pairs.json").read_text())["plan"]
+    assert plan["cuts"] == {"0": [14]} and plan["segments_file"] == str(sidecar)
+    # Only the dims that cannot jump in one control step: dim 3 alone sees the join, dim 0 alone does not.
+    res = run(prefflow_pairs.parse_args(joined_args(data, joined, tmp_path / "dims", "--takeovers.max_state_step=0.01",
+                                                    "--takeovers.state_step_dims=[0]")))
+    assert res["stats"]["joins_split"] == 0
+
+
+def test_bad_join_options_are_refused(data, joined, tmp_path):
+    code, err = run_cli(joined_args(data, joined, tmp_path / "o", "--takeovers.max_state_step=0"))
+    assert code == 2 and "max_state_step` must be > 0" in err
+    code, err = run_cli(joined_args(data, joined, tmp_path / "o", f"--takeovers.segments_file={tmp_path / 'no'}"))
+    assert code == 2 and "does not exist" in err
+    bad = tmp_path / "bad.jsonl"
+    bad.write_text('{"frame": 3}\n')
+    code, err = run_cli(joined_args(data, joined, tmp_path / "o", f"--takeovers.segments_file={bad}"))
+    assert code == 2 and '"cuts"' in err
+
+
+def test_takeovers_and_demos_with_another_action_space_of_the_same_size_are_refused(data, tmp_path):
+    import shutil as sh
+
+    other = tmp_path / "demos_renamed"
+    sh.copytree(data / "demos", other)
+    info = json.loads((other / "meta" / "info.json").read_text())
+    info["features"]["action"]["names"] = ["x.pos", "y.pos", "z.pos", "yaw.pos"]
+    (other / "meta" / "info.json").write_text(json.dumps(info, indent=4))
+    code, err = run_cli([a.replace(str(data / "demos"), str(other)) for a in args(data, tmp_path / "o")])
+    assert code == 2 and "another action/state space" in err and "yaw.pos" in err

@@ -70,3 +70,50 @@ def test_histogram_marks_k():
     assert "(<K: no window)" in text and "(≥K: has windows)" in text
     lines = text.splitlines()
     assert sum(int(line.split()[-1]) for line in lines) == 6
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Joins (data/segments.py)
+# ----------------------------------------------------------------------------------------------------------------
+def test_split_segment_and_state_jumps():
+    from lerobot_prefflow.data.segments import split_segment, state_jump_cuts
+
+    assert split_segment(Segment(2, 20), [2, 9, 14, 20, 30]) == [Segment(2, 9), Segment(9, 14), Segment(14, 20)]
+    states = np.cumsum(np.full((20, 3), 0.001), axis=0)
+    states[9:, 0] += 0.5  # a jump between frames 8 and 9 in dim 0 only
+    states[4:, 2] += 0.5  # and one between 3 and 4 in dim 2
+    assert state_jump_cuts(states, Segment(2, 20), 0.01) == [4, 9]
+    assert state_jump_cuts(states, Segment(2, 20), 0.01, dims=[0]) == [9]
+    assert state_jump_cuts(states, Segment(5, 20), 0.6) == []
+
+
+def test_the_simulated_humans_log_cuts_a_joined_run_where_it_paused(tmp_path):
+    """A correction answered 20 actions, paused after the 8th (answers_at_pauses) and went on: with LeRobot's smooth
+    handover DAgger asked once unrecorded at each PAUSED -> CORRECTING, so the run holds 20 - 2 = 18 frames and the
+    second part starts 8 - 1 = 7 frames in. A second correction without a pause is left whole."""
+    import json
+
+    from lerobot_prefflow.data.segments import load_cuts
+    from lerobot_prefflow.data.sources import EpisodeRows
+
+    flags = np.array([F] * 5 + [T] * 18 + [F] * 4 + [T] * 11 + [F] * 2)
+    episodes = [EpisodeRows(0, np.arange(40), np.arange(40), np.zeros((40, 4)), flags)]
+    log = [{"event": "episode_start", "episode": 0},
+           {"event": "correction", "episode": 0, "frames": 20, "pauses": [[30, 34]], "answers_at_pauses": [8]},
+           {"event": "correction", "episode": 0, "frames": 12, "pauses": [], "answers_at_pauses": []}]
+    path = tmp_path / "human.jsonl"
+    path.write_text("".join(json.dumps(m) + "\n" for m in log))
+    assert load_cuts(path, episodes, converting_subset=False) == {0: [5 + 7]}
+    # Without smooth handover every answer is a frame: the same log then fits runs of 20 and 12 frames.
+    flags0 = np.array([F] * 5 + [T] * 20 + [F] * 4 + [T] * 12)
+    assert load_cuts(path, [EpisodeRows(0, np.arange(41), np.arange(41), np.zeros((41, 4)), flags0)], False) \
+        == {0: [5 + 8]}
+    with pytest.raises(Exception, match="does not belong to this recording"):
+        bad = np.array([F] * 5 + [T] * 14 + [F] * 4 + [T] * 11)
+        load_cuts(path, [EpisodeRows(0, np.arange(34), np.arange(34), np.zeros((34, 4)), bad)], False)
+    with pytest.raises(Exception, match="convert all episodes"):
+        load_cuts(path, episodes, converting_subset=True)
+    # Corrections-only recording: each part of the paused correction is an episode of its own; nothing to cut.
+    parts = [EpisodeRows(e, np.arange(n), np.arange(n), np.zeros((n, 4)), np.ones(n, bool))
+             for e, n in enumerate([7, 11, 11])]
+    assert load_cuts(path, parts, converting_subset=False) == {}

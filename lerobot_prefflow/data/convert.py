@@ -125,6 +125,11 @@ def run(cfg: PairsConfig) -> dict:
             if a and b and tuple(a["shape"]) != tuple(b["shape"]):
                 raise PairsError(f"`{key}` has shape {tuple(a['shape'])} in the takeovers but {tuple(b['shape'])} "
                                  "in the demos; they go into one dataset, so record them alike.")
+            # Same size, other meaning (e.g. joint targets against Cartesian ones): the names tell, where both
+            # recorders wrote them. A base checkpoint stores shapes only, so against the base only size is checked.
+            if a and b and a.get("names") and b.get("names") and a["names"] != b["names"]:
+                raise PairsError(f"`{key}` is named {a['names']} in the takeovers but {b['names']} in the demos: "
+                                 "another action/state space. Record both with the robot the base was trained on.")
     base = {**describe_base(sampler), "cameras": cameras}
     plan_record = {
         "format": WORK_FORMAT, "scored_steps": cfg.scored_steps, "scored_offset": cfg.scored_offset,

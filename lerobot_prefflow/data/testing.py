@@ -36,9 +36,11 @@ def write_takeover_dataset(root: str | Path, flags_per_episode: Sequence[Sequenc
                            layout: str = "dagger", repo_id: str = "local/rollout_test",
                            cameras: Sequence[str] = ("observation.images.wrist", "observation.images.front"),
                            image_size: int = 32, state_dim: int = 10, action_dim: int = 4, fps: int = 30,
-                           seed: int = 0, use_videos: bool = True):
+                           seed: int = 0, use_videos: bool = True,
+                           states_per_episode: Sequence[np.ndarray] | None = None):
     """One episode per entry of `flags_per_episode` (its per-frame takeover flags). Actions encode
-    (episode, frame) so tests can check chunks: action[j] = episode + frame / 1000 + j / 10."""
+    (episode, frame) so tests can check chunks: action[j] = episode + frame / 1000 + j / 10. States are random
+    unless `states_per_episode` gives them ((T, state_dim) per episode, e.g. a smooth path with known jumps)."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     rng = np.random.default_rng(seed)
@@ -56,7 +58,8 @@ def write_takeover_dataset(root: str | Path, flags_per_episode: Sequence[Sequenc
     for e, flags in enumerate(flags_per_episode):
         for f, flag in enumerate(flags):
             frame = {cam: rng.integers(0, 256, (image_size, image_size, 3), dtype=np.uint8) for cam in cameras}
-            frame["observation.state"] = rng.uniform(-1, 1, state_dim).astype(np.float32)
+            frame["observation.state"] = (rng.uniform(-1, 1, state_dim) if states_per_episode is None
+                                          else np.asarray(states_per_episode[e][f])).astype(np.float32)
             frame["action"] = (e + f / 1000 + np.arange(action_dim) / 10).astype(np.float32)
             frame["task"] = TASK
             if layout == "dagger":

@@ -40,6 +40,11 @@ class PrefflowSimRobotConfig(RobotConfig):
         episode_length: control steps after which an unfinished episode ends (the env's time limit).
         hold_steps: control steps a finished episode is held (the seated peg stays in view) before the robot resets
             itself; the scripted human can hold it longer (never during a correction or a recorded demo).
+        results_file: append one JSON line per finished episode here (``episode``, ``seed``, ``success``,
+            ``steps``, ...): how success is measured under ``lerobot-rollout``, which records no outcome itself.
+        stop_after_episodes: once this many episodes have finished, stop the LeRobot command as an operator's
+            Ctrl-C would (SIGINT to this process: LeRobot's signal handler ends the loop and tears down cleanly);
+            0 = never.
     """
 
     sim_id: str = DEFAULT_SIM_ID
@@ -51,6 +56,8 @@ class PrefflowSimRobotConfig(RobotConfig):
     seed_offset: int = 0
     episode_length: int = 300
     hold_steps: int = 10
+    results_file: str | None = None
+    stop_after_episodes: int = 0
 
     def __post_init__(self):
         # RobotConfig.__post_init__ only checks a `cameras` dict of camera configs, which this config has not.
@@ -71,3 +78,5 @@ class PrefflowSimRobotConfig(RobotConfig):
             raise ValueError(f"--robot.image_size={self.image_size} is too small; use >= 16 (default 64)")
         if self.episode_length < 1 or self.hold_steps < 0:
             raise ValueError("--robot.episode_length must be >= 1 and --robot.hold_steps >= 0")
+        if self.stop_after_episodes < 0:
+            raise ValueError(f"--robot.stop_after_episodes={self.stop_after_episodes}; use 0 (never) or a count")

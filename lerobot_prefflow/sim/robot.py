@@ -24,13 +24,29 @@ Contract:
   action it sent, not this return value; the two differ only when a command outruns the rate limit.
 - LeRobot's fps must be 30 (``--fps`` / ``--dataset.fps``): simulated time is counted in control steps, and a
   dataset recorded at another rate would mislabel every timestamp.
+- Outcomes: LeRobot's rollout records no success, so with ``--robot.results_file`` the robot appends one JSON line
+  per finished episode (:class:`EpisodeResults`), and ``--robot.stop_after_episodes=N`` ends the command after N
+  (SIGINT to its own process, which LeRobot's ``ProcessSignalHandler`` turns into a clean shutdown).
+- Known limitation: when the robot resets itself while the policy drives (``lerobot-rollout`` base / sentry /
+  highlight, or DAgger in AUTONOMOUS), the inference engine still holds the old episode's queued actions (sync:
+  up to ``n_action_steps`` − 1; RTC: the queue, which also pins the next chunk's prefix as
+  ``prev_chunk_left_over``). LeRobot resets the engine only at start, after a DAgger pause
+  (PAUSED → AUTONOMOUS) and per episode of ``--strategy.type=episodic``; a ``Robot`` cannot reach it. So the
+  first actions of every episode but the first may come from the previous episode's last chunk. See
+  docs/recording_sim.md.
 """
 
 from __future__ import annotations
 
+import json
 import logging
+import os
+import signal
 import sys
+import threading
+import time
 from functools import cached_property
+from pathlib import Path
 
 import numpy as np
 
@@ -45,6 +61,49 @@ logger = logging.getLogger(__name__)
 
 STATE_KEYS = ("x.pos", "y.pos", "z.pos", "yaw.pos", "x.vel", "y.vel", "z.vel")  # = agent_pos[:7]
 ACTION_KEYS = ("x.pos", "y.pos", "z.pos", "yaw.pos")
+
+
+class EpisodeResults:
+    """The outcome of every episode the session finishes, as JSON lines; optionally stops the process after N.
+
+    A session observer (:class:`~lerobot_prefflow.sim.session.SessionObserver`) that never holds the robot.
+    """
+
+    def __init__(self, path: str | None, stop_after: int, describe: dict):
+        self.path = Path(path) if path else None
+        if self.path is not None:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.stop_after = int(stop_after)
+        self.describe = describe
+        self.finished = 0
+        self._stopped = False
+        self._lock = threading.Lock()
+
+    def on_episode_start(self, session) -> None:
+        pass
+
+    def on_step(self, session) -> None:
+        pass
+
+    def holds_robot(self, session) -> bool:
+        return False
+
+    def on_episode_end(self, session) -> None:
+        ep = session.episode
+        record = {"episode": ep.index, "seed": ep.seed, "success": ep.success, "steps": ep.finished_at,
+                  "time_limit": not ep.success and ep.finished_at >= session.episode_length, "t": time.time(),
+                  **self.describe}
+        with self._lock:
+            self.finished += 1
+            if self.path is not None:
+                with open(self.path, "a", encoding="utf-8") as fh:  # one whole line per write
+                    fh.write(json.dumps(record) + "\n")
+            stop = self.stop_after and self.finished >= self.stop_after and not self._stopped
+            self._stopped = self._stopped or bool(stop)
+        if stop:
+            logger.info("prefflow_sim: %d episodes finished (--robot.stop_after_episodes); stopping the command as "
+                        "Ctrl-C would", self.finished)
+            os.kill(os.getpid(), signal.SIGINT)
 
 
 class PrefflowSimRobot(Robot):
@@ -103,12 +162,20 @@ class PrefflowSimRobot(Robot):
         session.attach(env, seed_for=lambda i: base + i, episode_length=cfg.episode_length,
                        hold_steps=cfg.hold_steps)
         self.session = session
+        self.results = None
+        if cfg.results_file or cfg.stop_after_episodes:
+            self.results = EpisodeResults(cfg.results_file, cfg.stop_after_episodes,
+                                          {"task": cfg.task, "split": cfg.split, "seeds": cfg.seeds,
+                                           "sim_id": cfg.sim_id})
+            session.add_observer(self.results)
         logger.info("%s connected: task %s, split %s, %d px, cameras %s, seeds from %d", self, cfg.task, cfg.split,
                     cfg.image_size, list(cfg.camera_names), base)
 
     def disconnect(self) -> None:
         if not self.is_connected:
             raise DeviceNotConnectedError(f"{self} is not connected")
+        if getattr(self, "results", None) is not None:
+            self.session.remove_observer(self.results)
         self.session.detach()
         release_session(self.config.sim_id)
         self.session = None
