@@ -287,29 +287,27 @@ def test_lerobot_record_writes_the_sims_expert_demos(demos):
 
 @pytest.fixture(scope="module")
 def base(demos, tmp_path_factory) -> Path:
-    """A tiny random pi05_small with the demos' features and (exact global) statistics."""
+    """pi05_small trained by `lerobot-train` on the recorded demos (2 steps: the loop, not the skill, is tested),
+    after the demos' quantiles were made exact (LeRobot averages per-episode quantiles; see data/stats.py)."""
     from lerobot_prefflow.data.stats import write_global_quantiles
-    from lerobot_prefflow.policies.pi05_small.checkpoint import write_pi05_small_checkpoint
 
-    write_global_quantiles(demos["root"])  # LeRobot averages per-episode quantiles (see data/stats.py)
-    stats = json.loads((demos["root"] / "meta" / "stats.json").read_text())
-    stats = {k: {s: np.asarray(v, dtype=np.float32) for s, v in stats[k].items()}
-             for k in ("observation.state", "action")}
-    return write_pi05_small_checkpoint(tmp_path_factory.mktemp("base") / "pi05_small", CAMERAS, 7, 4,
-                                       image_size=IMG, stats=stats, chunk_size=20, n_action_steps=10,
-                                       num_inference_steps=3)
+    write_global_quantiles(demos["root"])
+    out = tmp_path_factory.mktemp("base") / "train"
+    run([str(BIN / "lerobot-train"), "--policy.type=pi05_small", "--dataset.repo_id=local/demos_usb",
+         f"--dataset.root={demos['root']}", f"--output_dir={out}", "--steps=2", "--save_freq=2",
+         "--batch_size=4", "--policy.device=cpu", "--policy.push_to_hub=false", "--wandb.enable=false",
+         "--num_workers=0", "--log_freq=1", "--policy.chunk_size=20", "--policy.n_action_steps=10",
+         f"--policy.image_resolution=[{IMG},{IMG}]", "--policy.num_inference_steps=3"], cwd=out.parent)
+    return out / "checkpoints" / "last" / "pretrained_model"
 
 
 @pytest.mark.slow
-def test_lerobot_train_trains_pi05_small_on_the_recorded_demos(demos, tmp_path):
-    run([str(BIN / "lerobot-train"), "--policy.type=pi05_small", "--dataset.repo_id=local/demos_usb",
-         f"--dataset.root={demos['root']}", f"--output_dir={tmp_path / 'out'}", "--steps=1", "--save_freq=1",
-         "--batch_size=4", "--policy.device=cpu", "--policy.push_to_hub=false", "--wandb.enable=false",
-         "--num_workers=0", "--log_freq=1", "--policy.chunk_size=20", "--policy.n_action_steps=10"], cwd=tmp_path)
-    config = json.loads((tmp_path / "out" / "checkpoints" / "last" / "pretrained_model" / "config.json").read_text())
-    assert config["type"] == "pi05_small"
+def test_lerobot_train_trains_pi05_small_on_the_recorded_demos(base):
+    config = json.loads((base / "config.json").read_text())
+    assert config["type"] == "pi05_small" and config["chunk_size"] == 20
     assert config["input_features"]["observation.state"]["shape"] == [7]
     assert sorted(k for k, v in config["input_features"].items() if v["type"] == "VISUAL") == sorted(CAMERAS)
+    assert (base / "model.safetensors").is_file() and (base / "policy_preprocessor.json").is_file()
 
 
 def rollout_cmd(work: Path, base: Path, repo_id: str, *extra: str) -> list[str]:
@@ -380,33 +378,122 @@ def test_dagger_corrections_only_writes_one_episode_per_correction(corrections_o
     assert all(c["unasked_steps"] == 0 for c in corrections)
 
 
-@pytest.mark.slow
-def test_prefflow_pairs_reads_lerobot_rollouts_dagger_datasets(continuous, corrections_only, demos, base, tmp_path):
-    """The converter's CLI on the continuous recording, its Python entry point on the corrections-only one."""
-    from lerobot_prefflow.data.convert import main as prefflow_pairs
+D = 1  # --scored_offset of the continuous pairs: the scorer guides steps [1, 1 + K), RTC's usual delay here
 
+
+def expected_parts(flags_per_episode: list[np.ndarray], corrections: list[dict]) -> list[int]:
+    """Segment lengths once each joined run is cut where its correction paused (the human's log is the truth;
+    LeRobot's smooth handover asks once, unrecorded, at every PAUSED -> CORRECTING)."""
+    runs = [n for flags in flags_per_episode for n in true_runs(flags)]
+    assert len(runs) == len(corrections)
+    parts = []
+    for n, c in zip(runs, corrections, strict=True):
+        resumed = sum(len(p) == 2 for p in c["pauses"])
+        u = (c["frames"] - n) // (1 + resumed)
+        cuts = [a - u * (j + 1) for j, a in enumerate(c["answers_at_pauses"][:resumed])]
+        parts += list(np.diff([0, *cuts, n]))
+    return parts
+
+
+@pytest.fixture(scope="module")
+def pairs(continuous, demos, base, tmp_path_factory) -> dict:
+    """`prefflow-pairs` on the continuous DAgger recording, its joins cut by the scripted human's log."""
+    out = tmp_path_factory.mktemp("pairs") / "pairs_usb"
+    proc = run([str(BIN / "prefflow-pairs"), "--takeovers.repo_id=local/rollout_usb",
+                f"--takeovers.root={continuous['root']}", f"--takeovers.segments_file={continuous['work'] / 'link' / 'human.jsonl'}",
+                f"--demos.root={demos['root']}", "--demos.repo_id=local/demos_usb", f"--policy.path={base}",
+                "--policy.device=cpu", f"--scored_steps={K}", f"--scored_offset={D}", "--progress=false",
+                "--output.repo_id=local/pairs_usb", f"--output.root={out}"], cwd=out.parent)
+    return {"root": out, "stdout": proc.stdout}
+
+
+@pytest.mark.slow
+def test_prefflow_pairs_cuts_dagger_joins_at_the_humans_pauses(pairs, continuous, demos):
+    _, eps = episodes_of(continuous["root"], "local/rollout_usb")
     _, demo_eps = episodes_of(demos["root"], "local/demos_usb")
-    anchors = sum(len(e["action"]) - K + 1 for e in demo_eps)
-    common = [f"--demos.root={demos['root']}", "--demos.repo_id=local/demos_usb", f"--policy.path={base}",
-              "--policy.device=cpu", f"--k={K}", "--progress=false", "--output.repo_id=local/pairs_usb"]
-    runs = {}
-    run([str(BIN / "prefflow-pairs"), "--takeovers.repo_id=local/rollout_usb",
-         f"--takeovers.root={continuous['root']}", *common, f"--output.root={tmp_path / 'pairs_continuous'}"],
-        cwd=tmp_path)
-    runs["continuous"] = (continuous, "local/rollout_usb", tmp_path / "pairs_continuous")
+    corrections = [m for m in link_messages(continuous["work"]) if m.get("event") == "correction"]
+    parts = expected_parts([e["intervention"] for e in eps], corrections)
+    resumed = sum(sum(len(p) == 2 for p in c["pauses"]) for c in corrections)
+    meta = json.loads((pairs["root"] / "meta" / "prefflow_pairs.json").read_text())
+    stats = meta["stats"]
+    assert stats["joins_from_segments_file"] == resumed >= 1 and stats["joins_split"] == resumed
+    assert stats["segments"] == len(parts) == len(true_runs(eps[0]["intervention"])) + resumed
+    assert stats["windows"] == sum(max(0, n - (D + K) + 1) for n in parts) > 0
+    assert stats["anchors"] == sum(max(0, len(e["action"]) - (D + K) + 1) for e in demo_eps)
+    assert stats["mixed_episodes"] == 1 and meta["plan"]["scored_offset"] == D
+    info = json.loads((pairs["root"] / "meta" / "info.json").read_text())
+    assert info["total_frames"] == stats["windows"] + stats["anchors"]
+    assert "joins split (segments file / state jumps)" in pairs["stdout"]
+
+
+@pytest.mark.slow
+def test_prefflow_pairs_reads_a_corrections_only_recording(corrections_only, base, tmp_path):
+    from lerobot_prefflow.scripts.prefflow_pairs import main as prefflow_pairs
+
+    _, eps = episodes_of(corrections_only["root"], "local/rollout_usb_corrections")
+    link = corrections_only["work"] / "link" / "human.jsonl"
     assert prefflow_pairs(["--takeovers.repo_id=local/rollout_usb_corrections",
-                           f"--takeovers.root={corrections_only['root']}", *common,
-                           f"--output.root={tmp_path / 'pairs_corrections'}"]) == 0
-    runs["corrections"] = (corrections_only, "local/rollout_usb_corrections", tmp_path / "pairs_corrections")
-    for name, (rec, repo_id, out) in runs.items():
-        _, eps = episodes_of(rec["root"], repo_id)
-        windows = sum(max(0, n - K + 1) for e in eps for n in true_runs(e["intervention"]))
-        stats = json.loads((out / "meta" / "prefflow_pairs.json").read_text())["stats"]
-        assert stats["windows"] == windows > 0, name
-        assert stats["anchors"] == anchors, name
-        out_info = json.loads((out / "meta" / "info.json").read_text())
-        assert out_info["total_frames"] == windows + anchors, name
-        if name == "corrections":
-            assert stats["corrections_only_episodes"] == len(eps) and stats["mixed_episodes"] == 0
-        else:
-            assert stats["mixed_episodes"] == 1
+                           f"--takeovers.root={corrections_only['root']}", f"--takeovers.segments_file={link}",
+                           f"--policy.path={base}", "--policy.device=cpu", f"--scored_steps={K}", "--progress=false",
+                           "--output.repo_id=local/pairs_c", f"--output.root={tmp_path / 'pairs'}"]) == 0
+    stats = json.loads((tmp_path / "pairs" / "meta" / "prefflow_pairs.json").read_text())["stats"]
+    assert stats["windows"] == sum(max(0, len(e["intervention"]) - K + 1) for e in eps) > 0
+    assert stats["corrections_only_episodes"] == len(eps) and stats["joins_split"] == 0
+
+
+@pytest.fixture(scope="module")
+def scorer(pairs, base, tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("scorer") / "train"
+    run([str(BIN / "lerobot-train"), "--policy.type=prefflow", f"--policy.base_path={base}",
+         "--dataset.repo_id=local/pairs_usb", f"--dataset.root={pairs['root']}", f"--policy.scored_steps={K}",
+         f"--policy.scored_offset={D}", "--policy.device=cpu", "--policy.push_to_hub=false", "--wandb.enable=false",
+         "--num_workers=0", "--steps=2", "--save_freq=2", "--batch_size=4", "--log_freq=1", f"--output_dir={out}"],
+        cwd=out.parent)
+    return out / "checkpoints" / "last" / "pretrained_model"
+
+
+def deploy(scorer: Path, work: Path, *extra: str) -> tuple[list[dict], str]:
+    """lerobot-rollout's base strategy (the policy drives, nothing is recorded) until the robot finished 2
+    episodes; returns the robot's results file and LeRobot's log."""
+    results = work / "results.jsonl"
+    proc = run([str(BIN / "lerobot-rollout"), "--strategy.type=base", f"--policy.path={scorer}", *ROBOT_FLAGS,
+                "--robot.split=deploy", "--robot.seeds=evaluation", "--robot.episode_length=30", "--robot.hold_steps=2",
+                f"--robot.results_file={results}", "--robot.stop_after_episodes=2", f"--task={TASK}", "--device=cpu",
+                "--play_sounds=false", "--return_to_initial_position=false", *extra], cwd=work, timeout=300)
+    return [json.loads(line) for line in results.read_text().splitlines()], proc.stdout + proc.stderr
+
+
+@pytest.mark.slow
+def test_the_whole_loop_through_lerobots_commands(demos, base, continuous, pairs, scorer, tmp_path):
+    """lerobot-record demos -> lerobot-train base -> lerobot-rollout DAgger -> prefflow-pairs -> lerobot-train
+    prefflow -> lerobot-rollout deployment, synchronous and with RTC (the fixtures ran the earlier commands and
+    asserted their exit codes)."""
+    from lerobot_prefflow.sim.seeds import SEED_BASES
+
+    assert json.loads((demos["root"] / "meta" / "info.json").read_text())["total_episodes"] == 2
+    assert (base / "model.safetensors").is_file() and (continuous["root"] / "meta" / "info.json").is_file()
+    config = json.loads((scorer / "config.json").read_text())
+    assert (config["type"], config["scored_steps"], config["scored_offset"]) == ("prefflow", K, D)
+    assert config["base_path"] == str(base) and config["rtc_config"] is None
+    for name, extra in {"sync": [], "rtc": ["--inference.type=rtc", "--inference.rtc.execution_horizon=10"]}.items():
+        work = tmp_path / name
+        work.mkdir()
+        results, log = deploy(scorer, work, *extra)
+        assert [r["seed"] for r in results] == [SEED_BASES["evaluation"], SEED_BASES["evaluation"] + 1], name
+        assert all(isinstance(r["success"], bool) and 1 <= r["steps"] <= 30 for r in results), results
+        assert all(r["time_limit"] == (not r["success"]) for r in results)
+        assert "Policy loaded: type=prefflow" in log and "stop_after_episodes" in log, log[-3000:]
+        assert ("RTC inference thread started" in log) == (name == "rtc"), log[-3000:]
+
+
+@pytest.mark.slow
+def test_training_refuses_pairs_converted_for_another_window(pairs, base):
+    from lerobot.datasets.dataset_metadata import LeRobotDatasetMetadata
+
+    from lerobot_prefflow.policies.prefflow.configuration_prefflow import PrefflowConfig
+    from lerobot_prefflow.policies.prefflow.modeling_prefflow import PrefflowPolicy
+
+    meta = LeRobotDatasetMetadata("local/pairs_usb", root=pairs["root"])
+    with pytest.raises(ValueError, match=f"--policy.scored_offset={D}"):
+        PrefflowPolicy(PrefflowConfig(base_path=str(base), device="cpu", scored_steps=K, scored_offset=0,
+                                      push_to_hub=False), dataset_meta=meta)

@@ -435,3 +435,17 @@ def test_takeovers_and_demos_with_another_action_space_of_the_same_size_are_refu
     (other / "meta" / "info.json").write_text(json.dumps(info, indent=4))
     code, err = run_cli([a.replace(str(data / "demos"), str(other)) for a in args(data, tmp_path / "o")])
     assert code == 2 and "another action/state space" in err and "yaw.pos" in err
+
+
+def test_a_base_trained_on_another_action_space_of_the_same_size_is_refused(data, tmp_path):
+    import shutil as sh
+
+    other = tmp_path / "base_ee"
+    sh.copytree(data / "base", other)
+    config = json.loads((other / "config.json").read_text())
+    config["action_feature_names"] = ["delta_x", "delta_y", "delta_z", "gripper"]  # as lerobot-train records it
+    (other / "config.json").write_text(json.dumps(config, indent=4))
+    code, err = run_cli([a for a in args(data, tmp_path / "o") if not a.startswith("--policy.path")]
+                        + [f"--policy.path={other}"])
+    assert code == 2 and "another action space" in err and "delta_x" in err and "joint_0.pos" in err
+    assert not (tmp_path / "o").exists()

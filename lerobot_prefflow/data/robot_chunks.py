@@ -65,6 +65,14 @@ def check_base_compatible(base_config, features: dict, fps: int, dataset_name: s
     elif action_feature is not None and tuple(features[ACTION]["shape"]) != tuple(action_feature.shape):
         problems.append(f"its action dimension is {tuple(features[ACTION]['shape'])} but the base predicts "
                         f"{tuple(action_feature.shape)}")
+    else:
+        # A base trained by lerobot-train records its dataset's action names (`action_feature_names`, pi05), so an
+        # action space of the same size but another meaning (joint targets against end-effector deltas) shows.
+        base_names = getattr(base_config, "action_feature_names", None)
+        names = features[ACTION].get("names")
+        if base_names and names and list(names) != list(base_names):
+            problems.append(f"its actions are {list(names)} but the base acts on {list(base_names)} "
+                            "(another action space)")
     state_feature = base_config.input_features.get(OBS_STATE)
     if state_feature is not None:
         if OBS_STATE not in features:
