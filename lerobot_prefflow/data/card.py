@@ -24,7 +24,7 @@ def card_values(cfg: PairsConfig, takeovers: Source, demos: Source | None, plan:
     s = plan.stats
     return {
         "repo_id": cfg.output.repo_id, "license": cfg.output.license, "scored_steps": cfg.scored_steps,
-        "stride": cfg.stride,
+        "stride": cfg.stride, "scored_offset": cfg.scored_offset, "joins_split": s.get("joins_split", 0),
         "seed": cfg.seed, "batch_size": cfg.policy.batch_size, "pairs": s["windows"], "anchors": s["anchors"],
         "episodes": total_episodes, "pair_episodes": s["episodes_with_pairs"],
         "anchor_episodes": s["demo_episodes_with_anchors"], "segments": s["segments"],
