@@ -1,10 +1,10 @@
-"""The real LeRobot recording loop in simulation (issue 22, items 1-3).
+"""The real LeRobot loop in simulation (issue 22).
 
 In-process tests check the `prefflow_sim` robot and `prefflow_scripted` teleoperator against LeRobot's own
-factories and against the sim's own expert. The slow tests run LeRobot's console scripts in subprocesses, as a user
-does: `lerobot-record` demos and `lerobot-rollout --strategy.type=dagger` takeovers (continuous and corrections-only),
-each under the keyboard driver's pseudo-terminal, then `prefflow-pairs` on what they wrote. Nothing in LeRobot is
-patched: the scripted human only answers `get_action` and has its keys typed into LeRobot's terminal.
+factories and the sim's expert. The slow tests run LeRobot's console scripts in subprocesses, as a user does:
+`lerobot-record` demos → `lerobot-train` base → `lerobot-rollout --strategy.type=dagger` takeovers (continuous and
+corrections-only, under the keyboard driver's pseudo-terminal) → `prefflow-pairs` → `lerobot-train` scorer →
+`lerobot-rollout` deployment, sync and RTC. Nothing in LeRobot is patched.
 """
 
 from __future__ import annotations
@@ -185,6 +185,19 @@ def test_the_robot_never_resets_during_a_correction(devices):
     assert [c["frames"] for c in human.corrections] == [10] and human.corrections[0]["reason"] == "external"
     robot.get_observation()  # released: the next tick starts the next episode
     assert robot.session.episode.index == 1 and robot.session.episode.seed == 100_001
+
+
+def test_the_robot_writes_one_result_line_per_finished_episode(devices, tmp_path):
+    results = tmp_path / "results.jsonl"
+    robot, teleop = devices({"episode_length": 5, "hold_steps": 1, "split": "deploy", "seeds": "evaluation",
+                             "results_file": str(results)}, {"mode": "demo"})
+    for _ in range(13):  # 5 steps + 1 held, twice, then one step of episode 2
+        robot.get_observation()
+        robot.send_action(teleop.get_action())
+    lines = [json.loads(line) for line in results.read_text().splitlines()]
+    assert [(r["episode"], r["seed"], r["steps"], r["success"], r["time_limit"]) for r in lines] == \
+        [(0, 300_000, 5, False, True), (1, 300_001, 5, False, True)]
+    assert {r["task"] for r in lines} == {"usb"} and robot.session.episode.index == 2
 
 
 def test_a_teleop_without_its_robot_says_how_to_pair_them(tmp_path):
@@ -399,8 +412,9 @@ def expected_parts(flags_per_episode: list[np.ndarray], corrections: list[dict])
 def pairs(continuous, demos, base, tmp_path_factory) -> dict:
     """`prefflow-pairs` on the continuous DAgger recording, its joins cut by the scripted human's log."""
     out = tmp_path_factory.mktemp("pairs") / "pairs_usb"
+    log = continuous["work"] / "link" / "human.jsonl"
     proc = run([str(BIN / "prefflow-pairs"), "--takeovers.repo_id=local/rollout_usb",
-                f"--takeovers.root={continuous['root']}", f"--takeovers.segments_file={continuous['work'] / 'link' / 'human.jsonl'}",
+                f"--takeovers.root={continuous['root']}", f"--takeovers.segments_file={log}",
                 f"--demos.root={demos['root']}", "--demos.repo_id=local/demos_usb", f"--policy.path={base}",
                 "--policy.device=cpu", f"--scored_steps={K}", f"--scored_offset={D}", "--progress=false",
                 "--output.repo_id=local/pairs_usb", f"--output.root={out}"], cwd=out.parent)
@@ -484,16 +498,3 @@ def test_the_whole_loop_through_lerobots_commands(demos, base, continuous, pairs
         assert all(r["time_limit"] == (not r["success"]) for r in results)
         assert "Policy loaded: type=prefflow" in log and "stop_after_episodes" in log, log[-3000:]
         assert ("RTC inference thread started" in log) == (name == "rtc"), log[-3000:]
-
-
-@pytest.mark.slow
-def test_training_refuses_pairs_converted_for_another_window(pairs, base):
-    from lerobot.datasets.dataset_metadata import LeRobotDatasetMetadata
-
-    from lerobot_prefflow.policies.prefflow.configuration_prefflow import PrefflowConfig
-    from lerobot_prefflow.policies.prefflow.modeling_prefflow import PrefflowPolicy
-
-    meta = LeRobotDatasetMetadata("local/pairs_usb", root=pairs["root"])
-    with pytest.raises(ValueError, match=f"--policy.scored_offset={D}"):
-        PrefflowPolicy(PrefflowConfig(base_path=str(base), device="cpu", scored_steps=K, scored_offset=0,
-                                      push_to_hub=False), dataset_meta=meta)

@@ -362,6 +362,17 @@ def test_scored_offset_pairs_the_executed_actions_with_the_same_steps_of_the_bas
         old = ref_key.index((int(ep[row]), int(fr[row]), 1.0))
         np.testing.assert_allclose(col(df, ROBOT_CHUNK)[row][:K - d], col(ref, ROBOT_CHUNK)[old][d:], atol=1e-5)
     assert pairs_offset(out) == d and res["stats"]["windows"] == 3
+    # lerobot-train builds the policy with the dataset's metadata: a scorer for another window is refused
+    from lerobot.datasets.dataset_metadata import LeRobotDatasetMetadata
+
+    from lerobot_prefflow.policies.prefflow.configuration_prefflow import PrefflowConfig
+    from lerobot_prefflow.policies.prefflow.modeling_prefflow import PrefflowPolicy
+
+    meta = LeRobotDatasetMetadata("local/pairs_test", root=out)
+    with pytest.raises(ValueError, match=f"--policy.scored_offset={d}"):
+        PrefflowPolicy(PrefflowConfig(base_path=str(data / "base"), device="cpu", push_to_hub=False), dataset_meta=meta)
+    PrefflowPolicy(PrefflowConfig(base_path=str(data / "base"), device="cpu", push_to_hub=False, scored_offset=d),
+                   dataset_meta=meta)
 
 
 @pytest.fixture(scope="module")

@@ -239,7 +239,8 @@ class PrefflowPolicy(PrefflowHubMixin, PreTrainedPolicy):
         """Where the guided window starts: the first action that will be executed (see guidance.py)."""
         offset = executed_offset(inference_delay if self._rtc_enabled() else None, self.backbone.chunk_size,
                                  self.config.scored_steps)
-        if offset != self.config.scored_offset and offset not in self._offsets_warned:
+        scores = self.config.inference_mode == "rerank" or self.config.guidance_weight != 0.0
+        if scores and offset != self.config.scored_offset and offset not in self._offsets_warned:
             self._offsets_warned.add(offset)
             logger.warning(
                 "prefflow: guiding chunk steps [%d, %d) (RTC inference_delay %s), but the scorer was trained on "
