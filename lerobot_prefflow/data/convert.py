@@ -34,7 +34,7 @@ from .writer import use_videos_for, write_output
 logger = logging.getLogger("prefflow-pairs")
 
 
-def summary_table(stats: dict, scored_steps: int) -> str:
+def summary_table(stats: dict, scored_steps: int, scored_offset: int = 0) -> str:
     rows = [
         ("takeover episodes", stats["takeover_episodes"]),
         ("  corrections-only", stats["corrections_only_episodes"]),
@@ -62,7 +62,8 @@ def summary_table(stats: dict, scored_steps: int) -> str:
     width = max(len(r[0]) for r in rows)
     lines = ["", "prefflow-pairs summary", "-" * (width + 14)]
     lines += [f"{name:<{width}}  {value}" for name, value in rows]
-    lines += ["segment-length histogram:", format_histogram(stats["segment_lengths"], scored_steps), ""]
+    lines += [f"segment-length histogram (a window needs {scored_offset + scored_steps} frames):",
+              format_histogram(stats["segment_lengths"], scored_offset + scored_steps), ""]
     return "\n".join(lines)
 
 
@@ -102,12 +103,14 @@ def run(cfg: PairsConfig) -> dict:
                                   converting_subset=t.episodes is not None)
     plan = make_plan(takeovers, demos, cfg.scored_steps, cfg.stride, cfg.demos.stride, cfg.scored_offset, cuts)
     plan.stats.update(join_counts)
+    span = cfg.scored_offset + cfg.scored_steps  # frames a window needs
     if plan.stats["windows"] == 0:
         raise PairsError(
-            f"No complete window of --scored_offset + K = {cfg.scored_offset} + {cfg.scored_steps} consecutive "
-            f"takeover frames in `{takeovers.repo_id}` "
-            f"({plan.stats['segments']} segments, flag `{takeovers.flag_key}`). Segment-length histogram:\n"
-            f"{format_histogram(plan.stats['segment_lengths'], cfg.scored_steps)}\n"
+            f"No complete window of K={cfg.scored_steps} consecutive takeover frames"
+            + (f" after an offset of --scored_offset={cfg.scored_offset}" if cfg.scored_offset else "")
+            + f" in `{takeovers.repo_id}` ({plan.stats['segments']} segments, flag `{takeovers.flag_key}`). "
+            f"Segment-length histogram (a window needs {span} frames):\n"
+            f"{format_histogram(plan.stats['segment_lengths'], span)}\n"
             "Lower `--scored_steps` (and train with the same `--policy.scored_steps`) or record longer takeovers."
         )
 
@@ -170,7 +173,7 @@ def run(cfg: PairsConfig) -> dict:
     url = None
     if cfg.output.push_to_hub:
         url = push_dataset(root, cfg.output.repo_id, cfg.output.private)
-    print(summary_table(stats, cfg.scored_steps))
+    print(summary_table(stats, cfg.scored_steps, cfg.scored_offset))
     print(f"pairs dataset: {root}" + (f"  (pushed to {url})" if url else ""))
     print(f"train: lerobot-train --policy.type=prefflow --policy.base_path={cfg.policy.path} "
           f"--dataset.repo_id={cfg.output.repo_id} --dataset.root={root} --policy.scored_steps={cfg.scored_steps} "
