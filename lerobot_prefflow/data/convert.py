@@ -25,6 +25,7 @@ from .card import card_values, push_dataset, render_card
 from .distributed import Distributed
 from .pairs_config import PairsConfig, PairsError, output_paths, validate_args
 from .plan import make_plan
+from .segments import find_cuts
 from .sources import Source
 from .windows import format_histogram
 from .work import WORK_FORMAT, open_work_folder, sample_units
@@ -33,12 +34,15 @@ from .writer import use_videos_for, write_output
 logger = logging.getLogger("prefflow-pairs")
 
 
-def summary_table(stats: dict, scored_steps: int) -> str:
+def summary_table(stats: dict, scored_steps: int, scored_offset: int = 0) -> str:
     rows = [
         ("takeover episodes", stats["takeover_episodes"]),
         ("  corrections-only", stats["corrections_only_episodes"]),
         ("  mixed (autonomous + takeover)", stats["mixed_episodes"]),
         ("  without any takeover frame", stats["episodes_without_takeover"]),
+        ("joins split (segments file / state jumps)", f"{stats.get('joins_split', 0)} "
+                                                      f"({stats.get('joins_from_segments_file', 0)} / "
+                                                      f"{stats.get('joins_from_state_jumps', 0)})"),
         ("takeover segments", stats["segments"]),
         ("takeover frames", stats["takeover_frames"]),
         (f"windows (K={scored_steps})", stats["windows"]),
@@ -58,7 +62,8 @@ def summary_table(stats: dict, scored_steps: int) -> str:
     width = max(len(r[0]) for r in rows)
     lines = ["", "prefflow-pairs summary", "-" * (width + 14)]
     lines += [f"{name:<{width}}  {value}" for name, value in rows]
-    lines += ["segment-length histogram:", format_histogram(stats["segment_lengths"], scored_steps), ""]
+    lines += [f"segment-length histogram (a window needs {scored_offset + scored_steps} frames):",
+              format_histogram(stats["segment_lengths"], scored_offset + scored_steps), ""]
     return "\n".join(lines)
 
 
@@ -85,19 +90,27 @@ def run(cfg: PairsConfig) -> dict:
     dist = Distributed()
     root, work = output_paths(cfg)
 
-    takeovers = Source(cfg.takeovers, "takeover", cfg.takeovers.intervention_key, needs_flag=True)
+    takeovers = Source(cfg.takeovers, "takeover", cfg.takeovers.intervention_key, needs_flag=True,
+                       read_states=cfg.takeovers.max_state_step is not None)
     demos = Source(cfg.demos, "demo") if cfg.demos.repo_id else None
     inputs = [takeovers.root] + ([demos.root] if demos else [])
     if _check_output_location(cfg, root.resolve(), work, [p.resolve() for p in inputs]):
         print(f"{root} is already complete; nothing to resume.")
         return {"output": str(root), "already_complete": True}
 
-    plan = make_plan(takeovers, demos, cfg.scored_steps, cfg.stride, cfg.demos.stride)
+    t = cfg.takeovers
+    cuts, join_counts = find_cuts(takeovers, t.segments_file, t.max_state_step, t.state_step_dims,
+                                  converting_subset=t.episodes is not None)
+    plan = make_plan(takeovers, demos, cfg.scored_steps, cfg.stride, cfg.demos.stride, cfg.scored_offset, cuts)
+    plan.stats.update(join_counts)
+    span = cfg.scored_offset + cfg.scored_steps  # frames a window needs
     if plan.stats["windows"] == 0:
         raise PairsError(
-            f"No complete window of K={cfg.scored_steps} consecutive takeover frames in `{takeovers.repo_id}` "
-            f"({plan.stats['segments']} segments, flag `{takeovers.flag_key}`). Segment-length histogram:\n"
-            f"{format_histogram(plan.stats['segment_lengths'], cfg.scored_steps)}\n"
+            f"No complete window of K={cfg.scored_steps} consecutive takeover frames"
+            + (f" after an offset of --scored_offset={cfg.scored_offset}" if cfg.scored_offset else "")
+            + f" in `{takeovers.repo_id}` ({plan.stats['segments']} segments, flag `{takeovers.flag_key}`). "
+            f"Segment-length histogram (a window needs {span} frames):\n"
+            f"{format_histogram(plan.stats['segment_lengths'], span)}\n"
             "Lower `--scored_steps` (and train with the same `--policy.scored_steps`) or record longer takeovers."
         )
 
@@ -115,9 +128,17 @@ def run(cfg: PairsConfig) -> dict:
             if a and b and tuple(a["shape"]) != tuple(b["shape"]):
                 raise PairsError(f"`{key}` has shape {tuple(a['shape'])} in the takeovers but {tuple(b['shape'])} "
                                  "in the demos; they go into one dataset, so record them alike.")
+            # Same size, other meaning (e.g. joint targets against Cartesian ones): the names tell, where both
+            # recorders wrote them. A base checkpoint stores shapes only, so against the base only size is checked.
+            if a and b and a.get("names") and b.get("names") and a["names"] != b["names"]:
+                raise PairsError(f"`{key}` is named {a['names']} in the takeovers but {b['names']} in the demos: "
+                                 "another action/state space. Record both with the robot the base was trained on.")
     base = {**describe_base(sampler), "cameras": cameras}
     plan_record = {
-        "format": WORK_FORMAT, "scored_steps": cfg.scored_steps, "stride": cfg.stride, "seed": cfg.seed,
+        "format": WORK_FORMAT, "scored_steps": cfg.scored_steps, "scored_offset": cfg.scored_offset,
+        "stride": cfg.stride, "seed": cfg.seed, "segments_file": t.segments_file,
+        "max_state_step": t.max_state_step, "state_step_dims": t.state_step_dims,
+        "cuts": {str(e): c for e, c in cuts.items()},
         "batch_size": cfg.policy.batch_size, "intervention_key": takeovers.flag_key,
         "takeovers": takeovers.describe(), "demos": demos.describe() if demos else None,
         "demos_stride": cfg.demos.stride, "base": {k: base[k] for k in ("path", "revision", "fingerprint")},
@@ -152,8 +173,9 @@ def run(cfg: PairsConfig) -> dict:
     url = None
     if cfg.output.push_to_hub:
         url = push_dataset(root, cfg.output.repo_id, cfg.output.private)
-    print(summary_table(stats, cfg.scored_steps))
+    print(summary_table(stats, cfg.scored_steps, cfg.scored_offset))
     print(f"pairs dataset: {root}" + (f"  (pushed to {url})" if url else ""))
     print(f"train: lerobot-train --policy.type=prefflow --policy.base_path={cfg.policy.path} "
-          f"--dataset.repo_id={cfg.output.repo_id} --dataset.root={root} --policy.scored_steps={cfg.scored_steps} ...")
+          f"--dataset.repo_id={cfg.output.repo_id} --dataset.root={root} --policy.scored_steps={cfg.scored_steps} "
+          f"--policy.scored_offset={cfg.scored_offset} ...")
     return {"output": str(root), "stats": stats, "url": url, **timing}

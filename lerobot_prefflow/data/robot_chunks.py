@@ -65,6 +65,14 @@ def check_base_compatible(base_config, features: dict, fps: int, dataset_name: s
     elif action_feature is not None and tuple(features[ACTION]["shape"]) != tuple(action_feature.shape):
         problems.append(f"its action dimension is {tuple(features[ACTION]['shape'])} but the base predicts "
                         f"{tuple(action_feature.shape)}")
+    else:
+        # A base trained by lerobot-train records its dataset's action names (`action_feature_names`, pi05), so an
+        # action space of the same size but another meaning (joint targets against end-effector deltas) shows.
+        base_names = getattr(base_config, "action_feature_names", None)
+        names = features[ACTION].get("names")
+        if base_names and names and list(names) != list(base_names):
+            problems.append(f"its actions are {list(names)} but the base acts on {list(base_names)} "
+                            "(another action space)")
     state_feature = base_config.input_features.get(OBS_STATE)
     if state_feature is not None:
         if OBS_STATE not in features:
@@ -127,12 +135,15 @@ class RobotChunkSampler:
         return batch
 
     @torch.no_grad()
-    def sample(self, items: Sequence[dict], seeds: Sequence[int], k: int, camera_keys: Sequence[str]) -> np.ndarray:
-        if k > self.chunk_size:
-            raise ValueError(f"K={k} exceeds the base's chunk_size={self.chunk_size}; use `--scored_steps` ≤ {self.chunk_size}.")
+    def sample(self, items: Sequence[dict], seeds: Sequence[int], k: int, camera_keys: Sequence[str],
+               offset: int = 0) -> np.ndarray:
+        """Steps [offset, offset + k) of one seeded base chunk per item, (B, k, A) in action units."""
+        if offset + k > self.chunk_size:
+            raise ValueError(f"`--scored_offset` + K = {offset} + {k} exceeds the base's chunk_size={self.chunk_size}; "
+                             f"use `--scored_offset` + `--scored_steps` ≤ {self.chunk_size}.")
         batch = self.preprocessor(self.present(items, camera_keys))
         noise = seeded_noise(seeds, self.chunk_size, self.max_action_dim).to(self.device)
-        actions = self.policy.predict_action_chunk(batch, noise=noise)[:, :k]
+        actions = self.policy.predict_action_chunk(batch, noise=noise)[:, offset:offset + k]
         actions = self.postprocessor(actions)
         return actions.detach().to("cpu", torch.float32).numpy()
 
