@@ -11,6 +11,9 @@ checkpoint's `num_inference_steps` overridden.
 the padded dims, so their velocity is never trained and, after the first Euler step, the padded dims of x_t leave
 the path the network saw in training (x_pad = t·noise_pad). With this flag every velocity call sees x_pad put back on
 that path; the real dims are integrated exactly as pi05 does.
+
+`--dims-from-one-step 2` (a diagnostic, not pi05's sampler): every chunk is sampled at T steps and at one step from the
+same noise, and the listed action dims (0 x, 1 y, 2 z, 3 yaw) are taken from the one-step chunk.
 """
 
 from __future__ import annotations
@@ -40,6 +43,20 @@ def put_padding_on_path(policy) -> None:
     model.sample_actions, model.denoise_step = sample_with_noise, denoise_on_path
 
 
+def take_dims_from_one_step(policy, dims: list[int]) -> None:
+    """Wrap `policy.model.sample_actions`: `dims` of the T-step chunk replaced by a one-step chunk's (same noise)."""
+    model = policy.model
+    sample_actions = model.sample_actions
+
+    def mixed(*args, noise=None, **kwargs):
+        chunk = sample_actions(*args, noise=noise, **kwargs)
+        one = sample_actions(*args, noise=noise, num_steps=1)
+        chunk[..., dims] = one[..., dims]
+        return chunk
+
+    model.sample_actions = mixed
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--policy.path", dest="policy_path", required=True)
@@ -50,6 +67,7 @@ def main() -> None:
     parser.add_argument("--seed-offset", type=int, default=0, help="offset into the validation range")
     parser.add_argument("--batch-size", type=int, default=10)
     parser.add_argument("--pad-on-path", action="store_true", help="see the module docstring")
+    parser.add_argument("--dims-from-one-step", type=int, nargs="+", default=None, help="see the module docstring")
     parser.add_argument("--json", default=None)
     args = parser.parse_args()
 
@@ -68,6 +86,8 @@ def main() -> None:
         adapter = LeRobotPolicyAdapter(args.policy_path, env_config_for(args.task, split, 64, None))
         if args.pad_on_path:
             put_padding_on_path(adapter.policy)
+        if args.dims_from_one_step:
+            take_dims_from_one_step(adapter.policy, args.dims_from_one_step)
         for steps in args.steps:
             adapter.policy.config.num_inference_steps = steps
             start = time.time()
