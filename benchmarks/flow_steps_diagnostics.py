@@ -51,7 +51,7 @@ def main() -> None:
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
     from lerobot.policies.factory import get_policy_class, make_pre_post_processors
 
-    from lerobot_prefflow.backbone import PI05Backbone
+    from lerobot_prefflow.backbones.pi05 import PI05Backbone
 
     cfg = PreTrainedConfig.from_pretrained(args.policy_path)
     policy = get_policy_class(cfg.type).from_pretrained(args.policy_path).eval()

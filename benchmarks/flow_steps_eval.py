@@ -83,13 +83,13 @@ def main() -> None:
     rows = []
     for split in args.splits:
         envs = [make_env(args.task, split, 64, None) for _ in range(min(args.batch_size, len(seeds)))]
-        adapter = LeRobotPolicyAdapter(args.policy_path, env_config_for(args.task, split, 64, None))
-        if args.pad_on_path:
-            put_padding_on_path(adapter.policy)
-        if args.dims_from_one_step:
-            take_dims_from_one_step(adapter.policy, args.dims_from_one_step)
         for steps in args.steps:
-            adapter.policy.config.num_inference_steps = steps
+            adapter = LeRobotPolicyAdapter(args.policy_path, env_config_for(args.task, split, 64, None),
+                                           overrides={"num_inference_steps": steps})
+            if args.pad_on_path:
+                put_padding_on_path(adapter.policy)
+            if args.dims_from_one_step:
+                take_dims_from_one_step(adapter.policy, args.dims_from_one_step)
             start = time.time()
             result = evaluate_batched(adapter, args.task, seeds, envs)
             k = int(sum(result["successes"]))
