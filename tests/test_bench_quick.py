@@ -51,7 +51,7 @@ def test_every_stage_produced_its_artifacts(quick_run):
     assert (task / "base" / "model" / "model.safetensors").is_file()
     # Every method samples with the preset's flow steps: the deployed base is the trained weights, re-configured.
     deployed = task / "deployed_base" / "model"
-    assert json.loads((deployed / "config.json").read_text())["num_inference_steps"] == 1
+    assert json.loads((deployed / "config.json").read_text())["num_inference_steps"] == 10  # pi05's default
     assert (deployed / "model.safetensors").resolve() == (task / "base" / "model" / "model.safetensors").resolve()
     scorer_cfg = json.loads((task / "scorers" / "full_s0" / "model" / "config.json").read_text())
     assert Path(scorer_cfg["base_path"]).resolve() == deployed.resolve()

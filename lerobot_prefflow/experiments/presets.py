@@ -28,10 +28,10 @@ class Preset:
     videos: int = 1  # frozen-vs-guided episode videos per task
     ablations: bool = True  # False: Table I only (frozen, Intervention BC, QGF, PreferenceFlow)
     gate_drift_after: int | None = None  # takeover gate: steps before "drifting away" counts (None: the sim's)
-    # Euler steps of the deployed sampler, the same for every method (frozen, BC, QGF, PreferenceFlow). Chosen on
-    # validation seeds (docs/results.md §2e): with 3 steps the frozen velocity field undoes the guidance of the
-    # first steps; with 1 the one guided step acts on the clean estimate whole.
-    flow_steps: int = 1
+    # Euler steps of the deployed sampler, the same for every method (frozen, BC, QGF, PreferenceFlow): pi05's
+    # default. The 1-step benchmark of docs/results.md §2e–§0e predates the base fix of docs/flow_steps_base.md
+    # (`max_action_dim` 4): with the padded dims' untrained velocity the sim base failed at 10 steps.
+    flow_steps: int = 10
     # Evaluation episodes stepped together, one batched policy call per chunk (sim/evaluation.py): each episode
     # keeps its own noise seed, so outcomes match one-at-a-time evaluation; 2.8x faster at 10 on 2 cores.
     eval_batch_size: int = 10
