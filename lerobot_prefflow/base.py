@@ -19,7 +19,6 @@ import torch
 from safetensors import safe_open
 
 from lerobot.configs.policies import PreTrainedConfig
-from lerobot.policies.pi05.configuration_pi05 import PI05Config
 from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.processor import PolicyProcessorPipeline
 from lerobot.processor.converters import (
@@ -30,6 +29,7 @@ from lerobot.processor.converters import (
 )
 
 from .atomic import write_text
+from .backbones.registry import SUPPORTED_TYPES, backbone_family
 
 BASE_WEIGHTS = "model.safetensors"
 # Only these are read from a base or scorer repo: never a pickle.
@@ -110,8 +110,8 @@ def resolve_base(reference: str | os.PathLike | None, revision: str | None = Non
     """
     if reference is None or str(reference) == "":
         raise BaseResolutionError(
-            "prefflow needs a frozen base policy: pass `--policy.base_path=<pi05 checkpoint folder or Hub id>` "
-            "(for example the `pretrained_model` folder of a pi05 lerobot-train checkpoint)."
+            "prefflow needs a frozen base policy: pass `--policy.base_path=<checkpoint folder or Hub id>` of a "
+            "pi05, pi0 or SmolVLA policy (for example the `pretrained_model` folder of a pi05 lerobot-train checkpoint)."
         )
     local = Path(reference).expanduser()
     if local.is_dir():
@@ -191,17 +191,26 @@ def fingerprint_weights(weights_file: Path) -> str:
     return fingerprint
 
 
-def supported_base_config(config: PreTrainedConfig) -> PI05Config:
-    if not isinstance(config, PI05Config):
+def supported_base_config(config: PreTrainedConfig) -> PreTrainedConfig:
+    """The base's config if an adapter (`backbones/registry.py`) guides it, else an error naming the supported
+    types; refuses the options under which the base's actions are not the flow's sample (see each check)."""
+    family = backbone_family(config)
+    if family is None:
         raise BaseResolutionError(
-            f"prefflow guides flow-matching policies in LeRobot's pi05 family (pi05, pi05_small); the base is a "
-            f"`{config.type}` policy. Train or pick a pi05 checkpoint as the base."
+            f"prefflow guides LeRobot flow-matching policies of type {', '.join(SUPPORTED_TYPES)}; the base is a "
+            f"`{config.type}` policy. Train or pick a checkpoint of one of those types as the base."
         )
     if getattr(config, "use_relative_actions", False):
-        raise BaseResolutionError("prefflow does not support pi05 bases trained with `use_relative_actions=true`.")
+        raise BaseResolutionError(f"prefflow does not support {family} bases trained with `use_relative_actions=true`.")
     for flag in ("use_visual_memory", "use_proprioceptive_memory"):
         if getattr(config, flag, False):
             raise BaseResolutionError(f"prefflow does not support pi05 memory (MEM); the base sets `{flag}=true`.")
+    if family == "smolvla":
+        if config.adapt_to_pi_aloha:  # SmolVLA then remaps the sampled actions, outside the guided flow
+            raise BaseResolutionError("prefflow does not support SmolVLA bases with `adapt_to_pi_aloha=true`.")
+        if not config.use_cache:
+            raise BaseResolutionError("prefflow needs SmolVLA's prefix KV cache: the base sets `use_cache=false`; "
+                                      "load it with `use_cache=true` (same weights, same actions).")
     return config
 
 

@@ -9,8 +9,11 @@ step i (t = t_i = 1 − i/T):
 w_i comes from the schedule (`guidance_schedule.py`; the paper's is w_i = 1). v is treated as a constant (no
 gradient through the frozen velocity field: QGF's identity-Jacobian choice) unless `Guidance.through_velocity`
 asks for the gradient of F(â0(x_t)) w.r.t. x_t through v (DPS-style; the step then covers every chunk step).
-Only the real action dims receive guidance, and by default only the first K steps; λ = 0 (or w_i = 0) returns v
-untouched, so the sampler is then bit-identical to pi05's. The loop itself is LeRobot's `euler_integrate`; this
+That is the NOISE_AT_1 convention of pi05, pi0 and SmolVLA; `guide_velocity` also has the NOISE_AT_0 form
+(â0 = x_t + (1 − t)·v, v' = v + λ·∇F), and a NOISE_AT_0 backbone is sampled time-reversed
+(`backbones.protocol.as_noise_at_1`), since LeRobot's `euler_integrate` runs t from 1 to 0. Only the real action
+dims receive guidance, and by default only the first K steps; λ = 0 (or w_i = 0) returns v untouched, so the
+sampler is then bit-identical to the base's. The loop itself is LeRobot's `euler_integrate`; this
 module only supplies its `denoise_fn`, plus the `posthoc` step on the finished chunk.
 
 Real-time chunking (RTC, `lerobot-rollout --inference.type=rtc`). `euler_integrate` wraps the `denoise_fn` in
@@ -39,7 +42,15 @@ from torch import Tensor
 from lerobot.policies.common.flow_matching import euler_integrate
 from lerobot.policies.rtc.modeling_rtc import RTCProcessor
 
-from .backbones.protocol import EncodedObservation, FlowBackbone
+from .backbones.protocol import (
+    NOISE_AT_1,
+    EncodedObservation,
+    FlowBackbone,
+    as_noise_at_1,
+    clean_estimate,
+    noise_level,
+    velocity_sign,
+)
 from .guidance_schedule import GuidanceSchedule, step_index
 from .scoring import KeysValues, Scorer, score_and_gradient
 
@@ -151,9 +162,12 @@ def guidance_step(grads: Tensor, weight: float | Tensor, max_norm: float | Tenso
 def guide_velocity(
     gradient: Callable[[Tensor], Tensor], x_t: Tensor, t: Tensor, v: Tensor, scored_steps: int, action_dim: int,
     guidance_weight: float | Tensor, max_guidance_norm: float | Tensor | None = None, normalize: bool = False,
-    offset: int = 0,
+    offset: int = 0, convention: str = NOISE_AT_1,
 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """One flow step's guidance: v' = v − λ·∇F(â0), â0 = x_t − t·v, on chunk steps [o, o + K) and real dims only.
+
+    That is the NOISE_AT_1 form; in general â0 = x_t − σ·s·v and v' = v − s·λ·∇F(â0) (`convention`, see
+    `backbones/protocol.py`): for NOISE_AT_0, â0 = x_t + (1 − t)·v and v' = v + λ·∇F.
 
     `gradient(â0[:, o:o+K, :A])` returns ∇F; v is a constant. λ is a scalar or one weight per real action dim (A,)
     (the schedule's w_i already in it). o = `offset` (0: the first K steps; see `executed_offset`). See
@@ -163,10 +177,10 @@ def guide_velocity(
         v' (B, H, padded_A), ‖∇F‖ per sample (NaN where not finite), finite (B,) and clipped (B,) flags.
     """
     window, a = slice(offset, offset + scored_steps), action_dim
-    clean = x_t[:, window, :a] - t[:, None, None] * v[:, window, :a]
+    clean = clean_estimate(x_t[:, window, :a], t, v[:, window, :a], convention)
     step, grad_norms, finite, clipped = guidance_step(gradient(clean), guidance_weight, max_guidance_norm, normalize)
     guided = v.clone()
-    guided[:, window, :a] = v[:, window, :a] - step.to(v.dtype)
+    guided[:, window, :a] = v[:, window, :a] - velocity_sign(convention) * step.to(v.dtype)
     return guided, grad_norms, finite, clipped
 
 
@@ -234,7 +248,7 @@ class ScorerView:
             x = x_t.detach().clone().requires_grad_(True)
             t = t.detach().clone()
             v = backbone.velocity(encoded, x, t)
-            clean = x[:, window, :a] - t[:, None, None] * v[:, window, :a]
+            clean = clean_estimate(x[:, window, :a], t, v[:, window, :a], backbone.time_convention)
             score = self.scorer(self.context, self.mask, clean, keys_values=self.keys_values).sum()
             (grads,) = torch.autograd.grad(score, x)
         return v.detach(), grads[:, :, :a]
@@ -275,6 +289,7 @@ def make_guided_denoise_fn(
     `CompiledGuidance` of this scorer) runs each clean-estimate step as one compiled graph. `offset` o: the scored
     window is chunk steps [o, o + K) (see the module docstring for RTC).
     """
+    backbone = as_noise_at_1(backbone)  # the time of LeRobot's `euler_integrate`, which calls this denoise_fn
     plain = lambda x_t, t: backbone.velocity(encoded, x_t, t)  # noqa: E731
     device = encoded.tokens.device
     weights = [_dims_weight(guidance.weight * w, guidance, backbone.action_dim, device)
@@ -287,7 +302,7 @@ def make_guided_denoise_fn(
     capped = guidance.max_norm is not None
 
     def guided_velocity(x_t: Tensor, t: Tensor) -> Tensor:
-        weight = weights[step_index(float(t.flatten()[0]), num_steps)]
+        weight = weights[step_index(float(noise_level(t.flatten()[:1], backbone.time_convention)), num_steps)]
         if not isinstance(weight, Tensor) and weight == 0.0:
             if stats is not None:
                 stats.grad_norms.append(torch.full((x_t.shape[0],), torch.nan))
@@ -296,7 +311,7 @@ def make_guided_denoise_fn(
             v, grads = view.gradient_through_velocity(backbone, encoded, x_t, t, k, offset)
             step, grad_norms, finite, clipped = guidance_step(grads, weight, guidance.max_norm, guidance.normalize)
             guided = v.clone()
-            guided[:, :, :a] = v[:, :, :a] - step.to(v.dtype)
+            guided[:, :, :a] = v[:, :, :a] - velocity_sign(backbone.time_convention) * step.to(v.dtype)
         else:
             v = plain(x_t, t)  # (B, H, padded_A), frozen
             if compiled is not None:
@@ -305,7 +320,8 @@ def make_guided_denoise_fn(
                                                                guidance.normalize, offset)
             else:
                 guided, grad_norms, finite, clipped = guide_velocity(view.gradient, x_t, t, v, k, a, weight,
-                                                                     guidance.max_norm, guidance.normalize, offset)
+                                                                     guidance.max_norm, guidance.normalize, offset,
+                                                                     backbone.time_convention)
         _record(stats, grad_norms, finite, clipped, capped)
         return guided
 
@@ -380,7 +396,7 @@ def rerank_chunks(
     Returns:
         chunks (B, H, padded_A) and all candidate scores (B, N).
     """
-    b = encoded.batch_size
+    b, backbone = encoded.batch_size, as_noise_at_1(backbone)
     repeated = backbone.repeat(encoded, num_candidates)
     if noise is None:
         noise = backbone.sample_noise(b * num_candidates, encoded.tokens.device)

@@ -12,6 +12,7 @@ from lerobot.policies.common.vla_utils import make_att_2d_masks, prepare_attenti
 from lerobot.policies.pi05.modeling_pi05 import PI05Policy
 from lerobot.utils.constants import OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TOKENS
 
+from .cache import repeat_rows
 from .protocol import FEATURE_SOURCES, NOISE_AT_1, EncodedObservation, FeatureSource
 
 
@@ -19,10 +20,12 @@ class PI05Backbone:
     """`FlowBackbone` over a LeRobot `PI05Policy` (pi05 or pi05_small)."""
 
     time_convention = NOISE_AT_1
+    policy_class: type = PI05Policy
 
-    def __init__(self, policy: PI05Policy, feature_source: FeatureSource = "prefix_hidden_states"):
-        if not isinstance(policy, PI05Policy):
-            raise TypeError(f"PI05Backbone needs a PI05Policy, got {type(policy).__name__}.")
+    def __init__(self, policy, feature_source: FeatureSource = "prefix_hidden_states"):
+        if not isinstance(policy, self.policy_class):
+            raise TypeError(f"{type(self).__name__} needs a {self.policy_class.__name__}, got "
+                            f"{type(policy).__name__}.")
         if feature_source not in FEATURE_SOURCES:
             raise ValueError(f"feature_source must be one of {FEATURE_SOURCES}, got {feature_source!r}.")
         self.policy = policy
@@ -36,10 +39,10 @@ class PI05Backbone:
         self.conditioning_dim = self.model.paligemma_with_expert.paligemma.config.text_config.hidden_size
         self.prefix_encodes = 0  # counted so tests and benchmarks can check "once per chunk"
 
-    def encode(self, batch: dict[str, Tensor]) -> EncodedObservation:
-        """pi05's prefix pass (as in `PI05Pytorch.sample_actions`), keeping the tokens it discards."""
+    def _prefix_pass(self, batch: dict[str, Tensor]) -> tuple[Tensor, Tensor, object]:
+        """The base's prefix embedding and prefix forward (as its `sample_actions`): tokens, pad mask, KV cache."""
         self.prefix_encodes += 1
-        images, img_masks = self.policy._preprocess_images(batch)  # noqa: SLF001  (pi05's own preprocessing)
+        images, img_masks = self.policy._preprocess_images(batch)  # noqa: SLF001  (the policy's own preprocessing)
         tokens, masks = batch[OBS_LANGUAGE_TOKENS], batch[OBS_LANGUAGE_ATTENTION_MASK]
         embs, pad_masks, att_masks = self.model.embed_prefix(images, img_masks, tokens, masks)
         att_4d = prepare_attention_masks_4d(make_att_2d_masks(pad_masks, att_masks))
@@ -53,11 +56,12 @@ class PI05Backbone:
             use_cache=True,
         )
         features = hidden if self.feature_source == "prefix_hidden_states" else embs
-        return EncodedObservation(
-            tokens=features.to(torch.float32),
-            mask=pad_masks,
-            sampler_state=(pad_masks, past_key_values),
-        )
+        return features.to(torch.float32), pad_masks, past_key_values
+
+    def encode(self, batch: dict[str, Tensor]) -> EncodedObservation:
+        """pi05's prefix pass (as in `PI05Pytorch.sample_actions`), keeping the tokens it discards."""
+        tokens, pad_masks, past_key_values = self._prefix_pass(batch)
+        return EncodedObservation(tokens=tokens, mask=pad_masks, sampler_state=(pad_masks, past_key_values))
 
     def velocity(self, encoded: EncodedObservation, x_t: Tensor, t: Tensor) -> Tensor:
         """v(x_t, t), shape (B, H, padded_action_dim), float32. pi05 clones the KV cache itself."""
@@ -71,18 +75,8 @@ class PI05Backbone:
 
     def repeat(self, encoded: EncodedObservation, n: int) -> EncodedObservation:
         """Each observation repeated n times (row i → rows i·n … i·n+n−1), without a second prefix pass."""
-        from transformers.cache_utils import DynamicCache
-
-        pad_masks, cache = encoded.sampler_state
-        repeated = DynamicCache(
-            tuple((k.repeat_interleave(n, 0), v.repeat_interleave(n, 0), sw) for k, v, sw in cache)
-        )
-        return replace(
-            encoded,
-            tokens=encoded.tokens.repeat_interleave(n, 0),
-            mask=encoded.mask.repeat_interleave(n, 0),
-            sampler_state=(pad_masks.repeat_interleave(n, 0), repeated),
-        )
+        return replace(encoded, tokens=repeat_rows(encoded.tokens, n), mask=repeat_rows(encoded.mask, n),
+                       sampler_state=repeat_rows(encoded.sampler_state, n))
 
     @property
     def device(self) -> torch.device:

@@ -17,9 +17,14 @@ from torch import Tensor
 # Which frozen tokens the scorer reads: the base's prefix input embeddings, or its prefix hidden states.
 FeatureSource = Literal["prefix_embeddings", "prefix_hidden_states"]
 FEATURE_SOURCES: tuple[str, ...] = get_args(FeatureSource)
-# x_t = t·noise + (1 − t)·action, sampled from t = 1 to t = 0 with dt = −1/T (pi0, pi05, SmolVLA: LeRobot's
-# `policies/common/flow_matching.py`).
+# Time conventions. Guidance needs the clean estimate â0 and which way a velocity moves x; both follow from the
+# noise level σ (1 at noise, 0 at the action) and s = dx/dσ ÷ v: â0 = x_t − σ·s·v, and v' = v − s·λ·∇F.
+# x_t = t·noise + (1 − t)·action, sampled from t = 1 to t = 0 with dt = −1/T, v ≈ noise − action: σ = t, s = +1
+# (pi0, pi05, SmolVLA: LeRobot's `policies/common/flow_matching.py`).
 NOISE_AT_1 = "noise_at_1"
+# x_t = (1 − t)·noise + t·action, sampled from t = 0 to t = 1, v ≈ action − noise: σ = 1 − t, s = −1 (GR00T's).
+NOISE_AT_0 = "noise_at_0"
+TIME_CONVENTIONS = (NOISE_AT_1, NOISE_AT_0)
 
 
 @dataclass
@@ -44,7 +49,7 @@ class EncodedObservation:
 class FlowBackbone(Protocol):
     """What PreferenceFlow needs from a frozen flow-matching policy."""
 
-    time_convention: str  # NOISE_AT_1 for every backbone so far
+    time_convention: str  # one of TIME_CONVENTIONS (every adapter so far: NOISE_AT_1)
     chunk_size: int  # H, steps per sampled chunk
     padded_action_dim: int  # width of x_t and v (pi05: max_action_dim = 32)
     action_dim: int  # real action dims; the rest is padding and never guided
@@ -65,3 +70,52 @@ class FlowBackbone(Protocol):
 
     @property
     def device(self) -> torch.device: ...
+
+
+def check_time_convention(convention: str) -> str:
+    if convention not in TIME_CONVENTIONS:
+        raise ValueError(f"Unknown flow time convention {convention!r}; a backbone declares one of "
+                         f"{', '.join(TIME_CONVENTIONS)} (see backbones/protocol.py).")
+    return convention
+
+
+def noise_level(t: Tensor, convention: str) -> Tensor:
+    """σ: 1 at pure noise, 0 at the action, from the backbone's flow time t."""
+    return t if check_time_convention(convention) == NOISE_AT_1 else 1 - t
+
+
+def velocity_sign(convention: str) -> float:
+    """s = dx/dσ ÷ v: +1 when v points from the action to the noise (NOISE_AT_1), −1 otherwise."""
+    return 1.0 if check_time_convention(convention) == NOISE_AT_1 else -1.0
+
+
+def clean_estimate(x_t: Tensor, t: Tensor, v: Tensor, convention: str = NOISE_AT_1) -> Tensor:
+    """â0 = x_t − σ·s·v, the one-Euler-step estimate of the clean chunk; t is (B,)."""
+    sigma = noise_level(t, convention)[:, None, None]
+    return x_t - velocity_sign(convention) * sigma * v
+
+
+class TimeReversed:
+    """A NOISE_AT_0 backbone seen in NOISE_AT_1 time (t' = 1 − t, v' = −v), which LeRobot's `euler_integrate`
+    (t from 1 to 0, also RTC's loop) integrates: x + dt'·v' = x + (1/T)·v, the backbone's own Euler step."""
+
+    time_convention = NOISE_AT_1
+
+    def __init__(self, backbone: FlowBackbone):
+        self.inner = backbone
+
+    def __getattr__(self, name):
+        return getattr(self.inner, name)
+
+    def velocity(self, encoded: EncodedObservation, x_t: Tensor, t: Tensor) -> Tensor:
+        return -self.inner.velocity(encoded, x_t, 1 - t)
+
+    def repeat(self, encoded: EncodedObservation, n: int) -> EncodedObservation:
+        return self.inner.repeat(encoded, n)
+
+
+def as_noise_at_1(backbone: FlowBackbone) -> FlowBackbone:
+    """The backbone in the time convention of LeRobot's `euler_integrate`, which every sampler here uses."""
+    if check_time_convention(backbone.time_convention) == NOISE_AT_1:
+        return backbone
+    return TimeReversed(backbone)

@@ -1,4 +1,4 @@
-"""`prefflow`: PreferenceFlow on a frozen LeRobot pi05.
+"""`prefflow`: PreferenceFlow on a frozen LeRobot flow policy (pi05, pi0 or SmolVLA; `backbones/registry.py`).
 
 The policy holds the frozen base outside its module tree (so its weights are never optimised, clipped, moved into
 train mode or written into a checkpoint) and a small trainable `PreferenceScorer`. `forward` is the paper's
@@ -22,7 +22,8 @@ from lerobot.policies.pretrained import PreTrainedPolicy, T
 from lerobot.policies.rtc.modeling_rtc import RTCProcessor
 from lerobot.utils.constants import ACTION
 
-from ...backbones.pi05 import PI05Backbone
+from ...backbones.protocol import as_noise_at_1
+from ...backbones.registry import make_backbone
 from ...base import (
     BASE_WEIGHTS,
     BaseResolutionError,
@@ -91,7 +92,7 @@ class ScoredBatch:
 
 
 class PrefflowPolicy(PrefflowHubMixin, PreTrainedPolicy):
-    """A frozen pi05 guided by a preference scorer learned from human takeovers."""
+    """A frozen flow-matching base (pi05, pi0, SmolVLA) guided by a preference scorer learned from human takeovers."""
 
     config_class = PrefflowConfig
     name = "prefflow"
@@ -114,7 +115,7 @@ class PrefflowPolicy(PrefflowHubMixin, PreTrainedPolicy):
                 raise BaseResolutionError(message)
             logger.warning("%s Continuing because allow_base_mismatch=true.", message)
         object.__setattr__(self, "_frozen_base", base)  # not a submodule: no parameters, no state_dict entries
-        self.backbone = PI05Backbone(base, config.feature_source)
+        self.backbone = as_noise_at_1(make_backbone(base, config.feature_source))  # euler_integrate's time
 
         # 2. Shapes agree between the config, the base and the data.
         k, action_dim = config.scored_steps, self.backbone.action_dim
