@@ -5,6 +5,7 @@ Importing this package registers with LeRobot:
 
 - policy `prefflow` (a frozen pi05 + a trainable scorer) and its processors,
 - policy `pi05_small` (LeRobot's pi05 at laptop size, for tests and the simulated benchmark),
+- policy `pi0_small` (LeRobot's pi0 with pi05_small's towers, for the pi0 backbone's tests),
 - policy `smolvla_small` (LeRobot's SmolVLA on a small VLM built in code, no Hub download),
 - env `prefflow_insertion` (the simulated precision-insertion tasks; running it needs the `[sim]` extra),
 - robot `prefflow_sim` (that env as a LeRobot robot) and teleoperator `prefflow_scripted` (the scripted human),
@@ -16,6 +17,7 @@ the simulated robot connects.
 
 from .policies.pi05_small import PI05SmallConfig
 from .policies.pi05_small import processor_pi05_small as _pi05_small_processors  # noqa: F401  (registers steps)
+from .policies.pi0_small import PI0SmallConfig
 from .policies.smolvla_small import SmolVLASmallConfig
 from .policies.prefflow import PrefflowConfig
 from .policies.prefflow import processor_prefflow as _prefflow_processors  # noqa: F401  (registers steps)
@@ -23,7 +25,7 @@ from .sim import config_robot as _sim_robot  # noqa: F401  (registers --robot.ty
 from .sim import config_teleop as _sim_teleop  # noqa: F401  (registers --teleop.type=prefflow_scripted)
 from .sim import configuration as _sim_configuration  # noqa: F401  (registers the env type; no MuJoCo import)
 
-__all__ = ["PI05SmallConfig", "PrefflowConfig", "SmolVLASmallConfig", "load_scorer"]
+__all__ = ["PI0SmallConfig", "PI05SmallConfig", "PrefflowConfig", "SmolVLASmallConfig", "load_scorer"]
 __version__ = "0.1.0"
 
 

@@ -18,9 +18,11 @@ PI05_NUM_HEADS = 8
 PI05_NUM_KV_HEADS = 1
 
 
-@PreTrainedConfig.register_subclass("pi05_small")
 @dataclass
-class PI05SmallConfig(PI05Config):
+class SmallTowers:
+    """The widths and depths of a small PaliGemma + Gemma expert (`SmallPaliGemmaWithExpertModel`), shared by
+    `pi05_small` and `pi0_small` (both upstream policies build the same two towers)."""
+
     # Gemma VLM (prefix) tower.
     vlm_width: int = 64
     vlm_depth: int = 2
@@ -37,6 +39,31 @@ class PI05SmallConfig(PI05Config):
     vision_num_heads: int = 2
     vision_patch_size: int = 16
 
+    def check_small_towers(self, kind: str) -> None:
+        for name in ("vlm_width", "vlm_depth", "vlm_mlp_dim", "head_dim", "expert_width", "expert_mlp_dim",
+                     "vision_width", "vision_depth", "vision_mlp_dim", "vision_num_heads",
+                     "vision_patch_size", "tokenizer_max_length"):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"{kind}: `{name}` must be positive, got {getattr(self, name)}.")
+        if self.vision_width % self.vision_num_heads:
+            raise ValueError(
+                f"{kind}: `vision_width` ({self.vision_width}) must be divisible by `vision_num_heads` "
+                f"({self.vision_num_heads})."
+            )
+        if self.image_resolution[0] % self.vision_patch_size:
+            raise ValueError(
+                f"{kind}: image side {self.image_resolution[0]} must be a multiple of `vision_patch_size` "
+                f"({self.vision_patch_size})."
+            )
+
+    @property
+    def image_tokens_per_camera(self) -> int:
+        return (self.image_resolution[0] // self.vision_patch_size) ** 2
+
+
+@PreTrainedConfig.register_subclass("pi05_small")
+@dataclass
+class PI05SmallConfig(PI05Config, SmallTowers):
     # Initialise the dimension-tagged state tokens with a code of the bin value and of the dimension (see
     # `init_state_token_embeddings`), standing in for the number embeddings real pi05 gets from pretraining.
     smooth_state_token_init: bool = True
@@ -57,24 +84,6 @@ class PI05SmallConfig(PI05Config):
 
     def __post_init__(self):
         super().__post_init__()
-        for name in ("vlm_width", "vlm_depth", "vlm_mlp_dim", "head_dim", "expert_width", "expert_mlp_dim",
-                     "vision_width", "vision_depth", "vision_mlp_dim", "vision_num_heads",
-                     "vision_patch_size", "tokenizer_max_length"):
-            if getattr(self, name) <= 0:
-                raise ValueError(f"pi05_small: `{name}` must be positive, got {getattr(self, name)}.")
+        self.check_small_towers("pi05_small")
         if not 0.0 <= self.camera_dropout < 1.0:
             raise ValueError(f"pi05_small: `camera_dropout` must be in [0, 1), got {self.camera_dropout}.")
-        if self.vision_width % self.vision_num_heads:
-            raise ValueError(
-                f"pi05_small: `vision_width` ({self.vision_width}) must be divisible by `vision_num_heads` "
-                f"({self.vision_num_heads})."
-            )
-        if self.image_resolution[0] % self.vision_patch_size:
-            raise ValueError(
-                f"pi05_small: image side {self.image_resolution[0]} must be a multiple of `vision_patch_size` "
-                f"({self.vision_patch_size})."
-            )
-
-    @property
-    def image_tokens_per_camera(self) -> int:
-        return (self.image_resolution[0] // self.vision_patch_size) ** 2

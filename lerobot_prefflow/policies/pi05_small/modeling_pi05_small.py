@@ -43,9 +43,13 @@ def init_state_token_embeddings(weight: torch.Tensor, token_ids: list[list[int]]
 
 
 class SmallPaliGemmaWithExpertModel(PaliGemmaWithExpertModel):
-    """`PaliGemmaWithExpertModel` with widths, depths, SigLIP size and vocabulary read from `PI05SmallConfig`."""
+    """`PaliGemmaWithExpertModel` with widths, depths, SigLIP size and vocabulary read from a `SmallTowers` config.
 
-    def __init__(self, config: PI05SmallConfig):
+    pi05's expert is conditioned on time by adaRMS (`expert_adarms=True`); pi0's is not (`pi0_small` passes False;
+    pi0's and pi05's `PaliGemmaWithExpertModel` are the same code in LeRobot 0.6).
+    """
+
+    def __init__(self, config: PI05SmallConfig, expert_adarms: bool = True):
         nn.Module.__init__(self)
         from transformers.models.auto import CONFIG_MAPPING
 
@@ -91,14 +95,14 @@ class SmallPaliGemmaWithExpertModel(PaliGemmaWithExpertModel):
             vocab_size=VOCAB_SIZE,
             hidden_activation="gelu_pytorch_tanh",
             dtype="float32",
-            use_adarms=True,
-            adarms_cond_dim=config.expert_width,
+            use_adarms=expert_adarms,
+            adarms_cond_dim=config.expert_width if expert_adarms else None,
         )
 
         self.paligemma = PaliGemmaForConditionalGenerationWithPiGemma(config=vlm)
         self.gemma_expert = PiGemmaForCausalLM(config=expert)
         self.gemma_expert.model.embed_tokens = None
-        if config.smooth_state_token_init:
+        if getattr(config, "smooth_state_token_init", False):
             init_state_token_embeddings(self.paligemma.model.language_model.embed_tokens.weight, state_token_ids())
 
         self.to_bfloat16_for_selected_params(config.dtype)

@@ -1,0 +1,39 @@
+"""Processors of `pi0_small`: pi0's pipeline (`make_pi0_pre_post_processors`, same step order and names) with the
+prompt tokenizer built in code (`pi05_small`'s) instead of PaliGemma's, so nothing is downloaded."""
+
+from lerobot.policies.pi0.processor_pi0 import Pi0NewLineProcessor
+from lerobot.processor import (
+    AbsoluteActionsProcessorStep,
+    ProcessorStep,
+    RelativeActionsProcessorStep,
+    make_default_policy_processor_steps,
+    make_policy_processor_pipelines,
+)
+
+from ..pi05_small.processor_pi05_small import LocalPromptTokenizerProcessorStep
+from .configuration_pi0_small import PI0SmallConfig
+
+
+def make_pi0_small_pre_post_processors(config: PI0SmallConfig, dataset_stats=None):
+    relative_step = RelativeActionsProcessorStep(
+        enabled=config.use_relative_actions,
+        exclude_joints=getattr(config, "relative_exclude_joints", []),
+        action_names=getattr(config, "action_feature_names", None),
+    )
+    steps = make_default_policy_processor_steps(config, dataset_stats)
+    input_steps: list[ProcessorStep] = [
+        steps.rename_observations,
+        steps.add_batch_dim,
+        Pi0NewLineProcessor(),
+        LocalPromptTokenizerProcessorStep(max_length=config.tokenizer_max_length, padding_side="right",
+                                          padding="max_length"),
+        steps.to_device,
+        relative_step,
+        steps.normalize,
+    ]
+    output_steps: list[ProcessorStep] = [
+        steps.unnormalize,
+        AbsoluteActionsProcessorStep(enabled=config.use_relative_actions, relative_step=relative_step),
+        steps.to_cpu,
+    ]
+    return make_policy_processor_pipelines(input_steps=input_steps, output_steps=output_steps)
