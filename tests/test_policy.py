@@ -131,7 +131,7 @@ def test_missing_base_and_non_flow_base_are_refused(tmp_path):
     act_dir.mkdir()
     ACTConfig()._save_pretrained(act_dir)
     save_file({"x": torch.zeros(1)}, str(act_dir / "model.safetensors"))
-    with pytest.raises(BaseResolutionError, match="pi05 family"):
+    with pytest.raises(BaseResolutionError, match="pi05, pi05_small, pi0"):
         make_policy(act_dir)
 
 
