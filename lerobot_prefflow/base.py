@@ -111,7 +111,7 @@ def resolve_base(reference: str | os.PathLike | None, revision: str | None = Non
     if reference is None or str(reference) == "":
         raise BaseResolutionError(
             "prefflow needs a frozen base policy: pass `--policy.base_path=<checkpoint folder or Hub id>` of a "
-            "pi05, pi0 or SmolVLA policy (for example the `pretrained_model` folder of a pi05 lerobot-train checkpoint)."
+            "pi05, pi0 or SmolVLA policy (for example the `pretrained_model` folder of a lerobot-train checkpoint)."
         )
     local = Path(reference).expanduser()
     if local.is_dir():
