@@ -1,0 +1,98 @@
+"""Guided vs base chunk latency for SmolVLA at its real size (random weights, float32), on this CPU.
+
+    python benchmarks/real_smolvla.py --repeats 5        # ~10 s to build, 1.9 GiB
+
+LeRobot's SmolVLA reads its VLM's config from the Hub (`HuggingFaceTB/SmolVLM2-500M-Video-Instruct`); offline,
+the same VLM is described in code (`SMOLVLM2_500M`, the published sizes: SmolLM2 text tower 960 wide, 15 heads
+/ 5 KV heads of 64, MLP 2560, vocabulary 49 280; SigLIP-B/16 vision tower at 512 px, pixel shuffle 4 → 64
+tokens per image) and written as a local VLM folder by `smolvla_small`'s config. Everything else is
+`SmolVLAConfig`'s default: the first 16 VLM layers, an expert 0.75× as wide, cross-attention every other layer,
+chunk 50, 10 flow steps. `params_M` is printed to compare with lerobot/smolvla_base (450.0 M parameters).
+The observation is `--cameras` images at 512 px, 48 prompt tokens and the state. Each timed call is one whole
+chunk (prefix pass + 10 flow steps) through `SmolVLABackbone`: λ = 0 (the base's own sampler, bit for bit), λ = 1
+with a width-256 scorer, and reranking 5 candidates.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import time
+
+import torch
+
+from common import timeit_interleaved
+
+SMOLVLM2_500M = dict(vlm_width=960, vlm_depth=32, vlm_mlp_dim=2560, vlm_heads=15, vlm_kv_heads=5, head_dim=64,
+                     vision_width=768, vision_depth=12, vision_mlp_dim=3072, vision_heads=12, vision_patch_size=16,
+                     pixel_shuffle=4, vocab_size=49_280, resize_imgs_with_padding=(512, 512), num_vlm_layers=16,
+                     expert_width_multiplier=0.75)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--warmup", type=int, default=1)
+    parser.add_argument("--cameras", type=int, default=3)
+    parser.add_argument("--json", default=None)
+    args = parser.parse_args()
+
+    from lerobot.configs import FeatureType, PolicyFeature
+
+    from lerobot_prefflow.backbones.smolvla import SmolVLABackbone
+    from lerobot_prefflow.guidance import Guidance, rerank_chunks, sample_guided_chunk
+    from lerobot_prefflow.policies.smolvla_small.configuration_smolvla_small import SmolVLASmallConfig
+    from lerobot_prefflow.policies.smolvla_small.modeling_smolvla_small import SmolVLASmallPolicy
+    from lerobot_prefflow.scorer import PreferenceScorer
+
+    torch.manual_seed(0)
+    cams = [f"observation.images.cam{i}" for i in range(args.cameras)]
+    features = {c: PolicyFeature(FeatureType.VISUAL, (3, 512, 512)) for c in cams}
+    features["observation.state"] = PolicyFeature(FeatureType.STATE, (6,))
+    cfg = SmolVLASmallConfig(device="cpu", input_features=features,
+                             output_features={"action": PolicyFeature(FeatureType.ACTION, (6,))},
+                             optimizer_lr=1e-4, **SMOLVLM2_500M)
+    start = time.perf_counter()
+    policy = SmolVLASmallPolicy(cfg).eval()
+    build_s = time.perf_counter() - start
+    backbone = SmolVLABackbone(policy)
+    scorer = PreferenceScorer(backbone.conditioning_dim, 6, 10, width=256, num_heads=8)
+    batch = {c: torch.rand(1, 3, 512, 512) for c in cams}
+    batch["observation.state"] = torch.randn(1, 6)
+    batch["observation.language.tokens"] = torch.randint(0, 1000, (1, 48))
+    batch["observation.language.attention_mask"] = torch.ones(1, 48, dtype=torch.bool)
+
+    def chunk(lam: float):
+        with torch.inference_mode():
+            sample_guided_chunk(backbone, backbone.encode(batch), scorer, Guidance(lam, 10))
+
+    def rerank():
+        with torch.inference_mode():
+            rerank_chunks(backbone, backbone.encode(batch), scorer, 5, 10)
+
+    def prefix():
+        with torch.inference_mode():
+            backbone.encode(batch)
+
+    modes = {"base": lambda: chunk(0.0), "guided": lambda: chunk(1.0), "rerank5": rerank, "prefix": prefix}
+    timings = timeit_interleaved(modes, args.repeats, args.warmup)  # shuffled order each round
+    with torch.inference_mode():
+        prefix_tokens = int(backbone.encode(batch).tokens.shape[1])
+    res = {"device": f"cpu ({torch.get_num_threads()} threads)", "repeats": args.repeats, "warmup": args.warmup,
+           "build_s": build_s, "params_M": sum(p.numel() for p in policy.parameters()) / 1e6,
+           "prefix_tokens": prefix_tokens, "cameras": args.cameras}
+    for name, t in timings.items():
+        res[f"{name}_ms"] = t["median_ms"]
+        res[f"{name}_ms_min_max"] = [t["min_ms"], t["max_ms"]]
+    res["guided_over_base"] = res["guided_ms"] / res["base_ms"]
+    res["rerank_over_base"] = res["rerank5_ms"] / res["base_ms"]
+    res["peak_rss_GiB"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
+    print(json.dumps(res, indent=2))
+    if args.json:
+        with open(args.json, "w") as fh:
+            json.dump(res, fh, indent=2)
+
+
+if __name__ == "__main__":
+    main()
