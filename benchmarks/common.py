@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import random
 import resource
@@ -91,6 +92,22 @@ def timeit_interleaved(calls: dict, repeats: int, warmup: int = 3, clock=elapsed
     return {name: {"median_ms": statistics.median(s), "p10_ms": float(np.percentile(s, 10)),
                    "p90_ms": float(np.percentile(s, 90)), "min_ms": min(s), "max_ms": max(s), "repeats": repeats}
             for name, s in samples.items()}
+
+
+def add_timings(res: dict, timings: dict) -> dict:
+    """`timeit_interleaved`'s medians and ranges into a result row: `<name>_ms`, `<name>_ms_min_max`."""
+    for name, t in timings.items():
+        res[f"{name}_ms"] = t["median_ms"]
+        res[f"{name}_ms_min_max"] = [t["min_ms"], t["max_ms"]]
+    return res
+
+
+def print_and_save(res: dict, path: str | None) -> None:
+    """A result row printed as JSON, and written to `path` when one is given."""
+    print(json.dumps(res, indent=2))
+    if path:
+        with open(path, "w") as fh:
+            json.dump(res, fh, indent=2)
 
 
 def peak_rss_mib() -> float:

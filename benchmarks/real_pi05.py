@@ -15,13 +15,12 @@ On CPU, bfloat16 matmuls need AMX or AVX-512-BF16 to be fast; building the model
 from __future__ import annotations
 
 import argparse
-import json
 import resource
 import time
 
 import torch
 
-from common import elapsed_ms, timeit_interleaved
+from common import add_timings, elapsed_ms, print_and_save, timeit_interleaved
 
 
 def main() -> None:
@@ -93,9 +92,7 @@ def main() -> None:
     res = {"device": torch.cuda.get_device_name() if device.type == "cuda" else f"cpu ({torch.get_num_threads()} "
            "threads)", "batch": b, "repeats": args.repeats, "warmup": warmup, "build_s": build_s,
            "params_B": sum(p.numel() for p in policy.parameters()) / 1e9, "prefix_tokens": prefix_tokens}
-    for name, t in timings.items():
-        res[f"{name}_ms"] = t["median_ms"]
-        res[f"{name}_ms_min_max"] = [t["min_ms"], t["max_ms"]]
+    add_timings(res, timings)
     if args.scaling_batch:
         big = make_batch(args.scaling_batch)
 
@@ -111,10 +108,7 @@ def main() -> None:
     if device.type == "cuda":
         res["peak_gpu_mem_GiB"] = torch.cuda.max_memory_allocated() / 2**30
     res["peak_rss_GiB"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
-    print(json.dumps(res, indent=2))
-    if args.json:
-        with open(args.json, "w") as fh:
-            json.dump(res, fh, indent=2)
+    print_and_save(res, args.json)
 
 
 if __name__ == "__main__":

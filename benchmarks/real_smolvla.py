@@ -16,13 +16,12 @@ with a width-256 scorer, and reranking 5 candidates.
 from __future__ import annotations
 
 import argparse
-import json
 import resource
 import time
 
 import torch
 
-from common import timeit_interleaved
+from common import add_timings, print_and_save, timeit_interleaved
 
 SMOLVLM2_500M = dict(vlm_width=960, vlm_depth=32, vlm_mlp_dim=2560, vlm_heads=15, vlm_kv_heads=5, head_dim=64,
                      vision_width=768, vision_depth=12, vision_mlp_dim=3072, vision_heads=12, vision_patch_size=16,
@@ -82,16 +81,11 @@ def main() -> None:
     res = {"device": f"cpu ({torch.get_num_threads()} threads)", "repeats": args.repeats, "warmup": args.warmup,
            "build_s": build_s, "params_M": sum(p.numel() for p in policy.parameters()) / 1e6,
            "prefix_tokens": prefix_tokens, "cameras": args.cameras}
-    for name, t in timings.items():
-        res[f"{name}_ms"] = t["median_ms"]
-        res[f"{name}_ms_min_max"] = [t["min_ms"], t["max_ms"]]
+    add_timings(res, timings)
     res["guided_over_base"] = res["guided_ms"] / res["base_ms"]
     res["rerank_over_base"] = res["rerank5_ms"] / res["base_ms"]
     res["peak_rss_GiB"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
-    print(json.dumps(res, indent=2))
-    if args.json:
-        with open(args.json, "w") as fh:
-            json.dump(res, fh, indent=2)
+    print_and_save(res, args.json)
 
 
 if __name__ == "__main__":

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import pytest
 import torch
-from safetensors.torch import save_file
 
 from lerobot_prefflow.base import BaseResolutionError, supported_base_config
 from lerobot_prefflow.guidance import Guidance, rerank_chunks, sample_guided_chunk
@@ -26,24 +25,13 @@ def smolvla_dir(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def pi0_dir(tmp_path_factory):
-    from lerobot.configs import FeatureType, PolicyFeature
-
     from lerobot_prefflow.policies.pi0_small.configuration_pi0_small import PI0SmallConfig
     from lerobot_prefflow.policies.pi0_small.modeling_pi0_small import PI0SmallPolicy
     from lerobot_prefflow.policies.pi0_small.processor_pi0_small import make_pi0_small_pre_post_processors
-    from lerobot_prefflow.policies.pi05_small.checkpoint import uniform_stats
+    from lerobot_prefflow.policies.pi05_small.checkpoint import write_small_checkpoint
 
-    torch.manual_seed(0)
-    features = {key: PolicyFeature(FeatureType.VISUAL, (3, 64, 64)) for key in CAMERAS}
-    features["observation.state"] = PolicyFeature(FeatureType.STATE, (STATE_DIM,))
-    config = PI0SmallConfig(device="cpu", input_features=features, push_to_hub=False,
-                            output_features={"action": PolicyFeature(FeatureType.ACTION, (ACTION_DIM,))})
-    out = tmp_path_factory.mktemp("pi0") / "pi0_small"
-    PI0SmallPolicy(config).save_pretrained(out)
-    stats = {"observation.state": uniform_stats(-1, 1, STATE_DIM), "action": uniform_stats(-1, 1, ACTION_DIM)}
-    for pipeline in make_pi0_small_pre_post_processors(config, dataset_stats=stats):
-        pipeline.save_pretrained(out)
-    return out
+    return write_small_checkpoint(tmp_path_factory.mktemp("pi0") / "pi0_small", PI0SmallConfig, PI0SmallPolicy,
+                                  make_pi0_small_pre_post_processors, CAMERAS, STATE_DIM, ACTION_DIM)
 
 
 def prefflow_and_batch(base_dir, **overrides):
@@ -116,7 +104,7 @@ def test_pi0_gives_the_scorer_the_state(pi0_dir):
     assert not torch.allclose(*scores)
 
 
-def test_base_check_accepts_each_family_and_names_them_when_refusing(tmp_path):
+def test_base_check_accepts_each_family_and_names_them_when_refusing():
     from lerobot.configs.policies import PreTrainedConfig
     from lerobot.policies.act.configuration_act import ACTConfig
     from lerobot.policies.pi0.configuration_pi0 import PI0Config
@@ -130,9 +118,5 @@ def test_base_check_accepts_each_family_and_names_them_when_refusing(tmp_path):
         supported_base_config(ACTConfig())
     with pytest.raises(BaseResolutionError, match="adapt_to_pi_aloha"):
         supported_base_config(SmolVLAConfig(adapt_to_pi_aloha=True))
-    act_dir = tmp_path / "act"
-    act_dir.mkdir()
-    ACTConfig()._save_pretrained(act_dir)
-    save_file({"x": torch.zeros(1)}, str(act_dir / "model.safetensors"))
-    with pytest.raises(BaseResolutionError, match="`act` policy"):
-        make_policy(act_dir)
+    with pytest.raises(BaseResolutionError, match="use_cache"):
+        supported_base_config(SmolVLAConfig(use_cache=False))

@@ -3,8 +3,6 @@
 
 from __future__ import annotations
 
-from dataclasses import replace
-
 import torch
 from torch import Tensor
 
@@ -12,32 +10,19 @@ from lerobot.policies.common.vla_utils import make_att_2d_masks, prepare_attenti
 from lerobot.policies.pi05.modeling_pi05 import PI05Policy
 from lerobot.utils.constants import OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TOKENS
 
-from .cache import repeat_rows
-from .protocol import FEATURE_SOURCES, NOISE_AT_1, EncodedObservation, FeatureSource
+from .common import PolicyBackbone
+from .protocol import EncodedObservation, FeatureSource
 
 
-class PI05Backbone:
+class PI05Backbone(PolicyBackbone):
     """`FlowBackbone` over a LeRobot `PI05Policy` (pi05 or pi05_small)."""
 
-    time_convention = NOISE_AT_1
-    policy_class: type = PI05Policy
+    policy_class = PI05Policy
 
     def __init__(self, policy, feature_source: FeatureSource = "prefix_hidden_states"):
-        if not isinstance(policy, self.policy_class):
-            raise TypeError(f"{type(self).__name__} needs a {self.policy_class.__name__}, got "
-                            f"{type(policy).__name__}.")
-        if feature_source not in FEATURE_SOURCES:
-            raise ValueError(f"feature_source must be one of {FEATURE_SOURCES}, got {feature_source!r}.")
-        self.policy = policy
-        self.model = policy.model
-        self.feature_source = feature_source
-        cfg = policy.config
-        self.chunk_size = cfg.chunk_size
-        self.padded_action_dim = cfg.max_action_dim
-        self.action_dim = cfg.output_features["action"].shape[0]
-        self.num_inference_steps = cfg.num_inference_steps
+        super().__init__(policy, feature_source)
+        self.num_inference_steps = policy.config.num_inference_steps
         self.conditioning_dim = self.model.paligemma_with_expert.paligemma.config.text_config.hidden_size
-        self.prefix_encodes = 0  # counted so tests and benchmarks can check "once per chunk"
 
     def _prefix_pass(self, batch: dict[str, Tensor]) -> tuple[Tensor, Tensor, object]:
         """The base's prefix embedding and prefix forward (as its `sample_actions`): tokens, pad mask, KV cache."""
@@ -69,15 +54,3 @@ class PI05Backbone:
         return self.model.denoise_step(
             prefix_pad_masks=prefix_pad_masks, past_key_values=past_key_values, x_t=x_t, timestep=t
         )
-
-    def sample_noise(self, batch_size: int, device: torch.device) -> Tensor:
-        return self.model.sample_noise((batch_size, self.chunk_size, self.padded_action_dim), device)
-
-    def repeat(self, encoded: EncodedObservation, n: int) -> EncodedObservation:
-        """Each observation repeated n times (row i → rows i·n … i·n+n−1), without a second prefix pass."""
-        return replace(encoded, tokens=repeat_rows(encoded.tokens, n), mask=repeat_rows(encoded.mask, n),
-                       sampler_state=repeat_rows(encoded.sampler_state, n))
-
-    @property
-    def device(self) -> torch.device:
-        return next(self.policy.parameters()).device

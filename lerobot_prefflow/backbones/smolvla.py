@@ -6,12 +6,10 @@ SmolVLA's `denoise_step` appends the suffix K/V to the prefix cache and crops it
 (`past_key_values.crop(prefix_len)`). Guidance may call the velocity more than once per encoding (reranking,
 gradients through the velocity, a failed step), and a crop on a cache that autograd or an exception left in
 another state would corrupt every later step. So each velocity call runs on a copy of the cache
-(`cache.copy_cache`, a few MB at SmolVLA's real size): the encoding stays exactly what the prefix pass produced.
+(`common.copy_cache`, a few MB at SmolVLA's real size): the encoding stays exactly what the prefix pass produced.
 """
 
 from __future__ import annotations
-
-from dataclasses import replace
 
 import torch
 from torch import Tensor
@@ -20,32 +18,21 @@ from lerobot.policies.common.vla_utils import make_att_2d_masks
 from lerobot.policies.smolvla.modeling_smolvla import SmolVLAPolicy
 from lerobot.utils.constants import OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TOKENS
 
-from .cache import copy_cache, repeat_rows
-from .protocol import FEATURE_SOURCES, NOISE_AT_1, EncodedObservation, FeatureSource
+from .common import PolicyBackbone, copy_cache
+from .protocol import EncodedObservation, FeatureSource
 
 
-class SmolVLABackbone:
+class SmolVLABackbone(PolicyBackbone):
     """`FlowBackbone` over a LeRobot `SmolVLAPolicy`."""
 
-    time_convention = NOISE_AT_1
+    policy_class = SmolVLAPolicy
 
     def __init__(self, policy: SmolVLAPolicy, feature_source: FeatureSource = "prefix_hidden_states"):
-        if not isinstance(policy, SmolVLAPolicy):
-            raise TypeError(f"SmolVLABackbone needs a SmolVLAPolicy, got {type(policy).__name__}.")
-        if feature_source not in FEATURE_SOURCES:
-            raise ValueError(f"feature_source must be one of {FEATURE_SOURCES}, got {feature_source!r}.")
-        cfg = policy.config
-        if not cfg.use_cache:
+        super().__init__(policy, feature_source)
+        if not policy.config.use_cache:
             raise ValueError("SmolVLABackbone needs the base's prefix KV cache (`use_cache=true`).")
-        self.policy = policy
-        self.model = policy.model
-        self.feature_source = feature_source
-        self.chunk_size = cfg.chunk_size
-        self.padded_action_dim = cfg.max_action_dim
-        self.action_dim = cfg.output_features["action"].shape[0]
-        self.num_inference_steps = cfg.num_steps
+        self.num_inference_steps = policy.config.num_steps
         self.conditioning_dim = self.model.vlm_with_expert.config.text_config.hidden_size
-        self.prefix_encodes = 0
 
     def encode(self, batch: dict[str, Tensor]) -> EncodedObservation:
         """SmolVLA's prefix pass (images, language, state), keeping the prefix tokens it discards."""
@@ -70,14 +57,3 @@ class SmolVLABackbone:
         prefix_pad_masks, past_key_values = encoded.sampler_state
         return self.model.denoise_step(prefix_pad_masks=prefix_pad_masks, past_key_values=copy_cache(past_key_values),
                                        x_t=x_t, timestep=t)
-
-    def sample_noise(self, batch_size: int, device: torch.device) -> Tensor:
-        return self.model.sample_noise((batch_size, self.chunk_size, self.padded_action_dim), device)
-
-    def repeat(self, encoded: EncodedObservation, n: int) -> EncodedObservation:
-        return replace(encoded, tokens=repeat_rows(encoded.tokens, n), mask=repeat_rows(encoded.mask, n),
-                       sampler_state=repeat_rows(encoded.sampler_state, n))
-
-    @property
-    def device(self) -> torch.device:
-        return next(self.policy.parameters()).device

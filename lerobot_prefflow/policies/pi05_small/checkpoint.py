@@ -29,36 +29,50 @@ def uniform_stats(low: float, high: float, dim: int) -> dict[str, np.ndarray]:
     return {k: np.full((dim,), v, dtype=np.float32) for k, v in values.items()}
 
 
-def write_pi05_small_checkpoint(
+def write_small_checkpoint(
     out_dir: str | Path,
+    config_class: type,
+    policy_class: type,
+    make_processors,
     camera_keys: list[str],
     state_dim: int,
     action_dim: int,
     image_size: int = 64,
     stats: dict[str, dict[str, np.ndarray]] | None = None,
     seed: int = 0,
-    **config_overrides,
+    **config_fields,
 ) -> Path:
-    """Build a randomly initialised `pi05_small` (seeded) and save model, config and processors to `out_dir`."""
+    """Build a randomly initialised small policy (seeded) and save model, config and processors to `out_dir`.
+
+    `config_fields` go to `config_class` with the camera, state and action features; stats default to
+    uniform on [-1, 1] for the state and the action.
+    """
     out_dir = Path(out_dir)
     torch.manual_seed(seed)
     features = {key: PolicyFeature(FeatureType.VISUAL, (3, image_size, image_size)) for key in camera_keys}
     features["observation.state"] = PolicyFeature(FeatureType.STATE, (state_dim,))
-    config = PI05SmallConfig(
+    config = config_class(
         device="cpu",
         input_features=features,
         output_features={"action": PolicyFeature(FeatureType.ACTION, (action_dim,))},
-        image_resolution=(image_size, image_size),
         push_to_hub=False,
-        **config_overrides,
+        **config_fields,
     )
     stats = stats or {
         "observation.state": uniform_stats(-1.0, 1.0, state_dim),
         "action": uniform_stats(-1.0, 1.0, action_dim),
     }
-    policy = PI05SmallPolicy(config)
-    pre, post = make_pi05_small_pre_post_processors(config, dataset_stats=stats)
+    policy = policy_class(config)
+    pre, post = make_processors(config, dataset_stats=stats)
     policy.save_pretrained(out_dir)
     pre.save_pretrained(out_dir)
     post.save_pretrained(out_dir)
     return out_dir
+
+
+def write_pi05_small_checkpoint(out_dir: str | Path, camera_keys: list[str], state_dim: int, action_dim: int,
+                                image_size: int = 64, stats=None, seed: int = 0, **config_overrides) -> Path:
+    """A randomly initialised `pi05_small` (seeded), saved to `out_dir` (see `write_small_checkpoint`)."""
+    return write_small_checkpoint(out_dir, PI05SmallConfig, PI05SmallPolicy, make_pi05_small_pre_post_processors,
+                                  camera_keys, state_dim, action_dim, image_size, stats, seed,
+                                  image_resolution=(image_size, image_size), **config_overrides)

@@ -19,6 +19,17 @@ PI05_NUM_KV_HEADS = 1
 
 
 @dataclass
+class SmallTraining:
+    """A small model trains at a far higher learning rate than the real one. Listed first among a config's bases,
+    so that these defaults win over the upstream config's."""
+
+    optimizer_lr: float = 1e-3
+    scheduler_warmup_steps: int = 100
+    scheduler_decay_steps: int = 3_000
+    scheduler_decay_lr: float = 1e-4
+
+
+@dataclass
 class SmallTowers:
     """The widths and depths of a small PaliGemma + Gemma expert (`SmallPaliGemmaWithExpertModel`), shared by
     `pi05_small` and `pi0_small` (both upstream policies build the same two towers)."""
@@ -63,7 +74,7 @@ class SmallTowers:
 
 @PreTrainedConfig.register_subclass("pi05_small")
 @dataclass
-class PI05SmallConfig(PI05Config, SmallTowers):
+class PI05SmallConfig(SmallTraining, PI05Config, SmallTowers):
     # Initialise the dimension-tagged state tokens with a code of the bin value and of the dimension (see
     # `init_state_token_embeddings`), standing in for the number embeddings real pi05 gets from pretraining.
     smooth_state_token_init: bool = True
@@ -75,12 +86,6 @@ class PI05SmallConfig(PI05Config, SmallTowers):
     # Smaller inputs than pi05's 224 px / 200 tokens.
     image_resolution: tuple[int, int] = (64, 64)
     tokenizer_max_length: int = 96
-
-    # A small model trains at a far higher learning rate than the 3B one.
-    optimizer_lr: float = 1e-3
-    scheduler_warmup_steps: int = 100
-    scheduler_decay_steps: int = 3_000
-    scheduler_decay_lr: float = 1e-4
 
     def __post_init__(self):
         super().__post_init__()

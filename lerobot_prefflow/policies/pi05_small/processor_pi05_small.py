@@ -45,6 +45,15 @@ class LocalPromptTokenizerProcessorStep(TokenizerProcessorStep):
         return super()._tokenize_text([tag_state_bins(t) for t in texts])
 
 
+def relative_actions_step(config) -> RelativeActionsProcessorStep:
+    """The relative-actions step as pi05's and pi0's pipelines build it (off unless `use_relative_actions`)."""
+    return RelativeActionsProcessorStep(
+        enabled=config.use_relative_actions,
+        exclude_joints=getattr(config, "relative_exclude_joints", []),
+        action_names=getattr(config, "action_feature_names", None),
+    )
+
+
 def make_pi05_small_pre_post_processors(
     config: PI05SmallConfig,
     dataset_stats: dict[str, dict[str, torch.Tensor]] | None = None,
@@ -53,11 +62,7 @@ def make_pi05_small_pre_post_processors(
     PolicyProcessorPipeline[PolicyAction, PolicyAction],
 ]:
     """pi05's pre/post-processors (see `make_pi05_pre_post_processors`) with the local tokenizer."""
-    relative_step = RelativeActionsProcessorStep(
-        enabled=config.use_relative_actions,
-        exclude_joints=getattr(config, "relative_exclude_joints", []),
-        action_names=getattr(config, "action_feature_names", None),
-    )
+    relative_step = relative_actions_step(config)
     steps = make_default_policy_processor_steps(config, dataset_stats)
     input_steps: list[ProcessorStep] = [
         steps.rename_observations,

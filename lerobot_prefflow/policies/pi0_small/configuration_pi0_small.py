@@ -8,18 +8,14 @@ from dataclasses import dataclass
 from lerobot.configs import PreTrainedConfig
 from lerobot.policies.pi0.configuration_pi0 import PI0Config
 
-from ..pi05_small.configuration_pi05_small import SmallTowers
+from ..pi05_small.configuration_pi05_small import SmallTowers, SmallTraining
 
 
 @PreTrainedConfig.register_subclass("pi0_small")
 @dataclass
-class PI0SmallConfig(PI0Config, SmallTowers):
+class PI0SmallConfig(SmallTraining, PI0Config, SmallTowers):
     image_resolution: tuple[int, int] = (64, 64)
     tokenizer_max_length: int = 48
-    optimizer_lr: float = 1e-3
-    scheduler_warmup_steps: int = 100
-    scheduler_decay_steps: int = 3_000
-    scheduler_decay_lr: float = 1e-4
 
     def __post_init__(self):
         super().__post_init__()

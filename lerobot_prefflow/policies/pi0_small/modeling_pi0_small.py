@@ -2,9 +2,10 @@
 
 Only construction changes (pi0's widths come from the fixed `gemma_2b` / `gemma_300m` variants and a hard-coded
 SigLIP): prefix embedding, prefix forward with KV cache, `embed_suffix(state, x_t, t)`, `denoise_step`, the sampler,
-the loss and the checkpoint format are pi0's own. tests/test_small_bases_upstream.py guards the constructors.
+the loss and the checkpoint format are pi0's own. tests/test_pi0_small_upstream.py guards the constructors.
 """
 
+import torch
 from torch import nn
 
 from lerobot.policies.pi0.modeling_pi0 import PI0Policy, PI0Pytorch
@@ -34,7 +35,9 @@ class SmallPI0Pytorch(PI0Pytorch):
         self.action_time_mlp_out = nn.Linear(width, width)
         self.gradient_checkpointing_enabled = False
         if config.compile_model:
-            raise ValueError("pi0_small: `compile_model` is not supported (a test model).")
+            torch.set_float32_matmul_precision("high")
+            self.sample_actions = torch.compile(self.sample_actions, mode=config.compile_mode)
+            self.forward = torch.compile(self.forward, mode=config.compile_mode)
 
 
 class PI0SmallPolicy(PI0Policy):

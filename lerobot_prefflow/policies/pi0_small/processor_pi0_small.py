@@ -5,21 +5,16 @@ from lerobot.policies.pi0.processor_pi0 import Pi0NewLineProcessor
 from lerobot.processor import (
     AbsoluteActionsProcessorStep,
     ProcessorStep,
-    RelativeActionsProcessorStep,
     make_default_policy_processor_steps,
     make_policy_processor_pipelines,
 )
 
-from ..pi05_small.processor_pi05_small import LocalPromptTokenizerProcessorStep
+from ..pi05_small.processor_pi05_small import LocalPromptTokenizerProcessorStep, relative_actions_step
 from .configuration_pi0_small import PI0SmallConfig
 
 
 def make_pi0_small_pre_post_processors(config: PI0SmallConfig, dataset_stats=None):
-    relative_step = RelativeActionsProcessorStep(
-        enabled=config.use_relative_actions,
-        exclude_joints=getattr(config, "relative_exclude_joints", []),
-        action_names=getattr(config, "action_feature_names", None),
-    )
+    relative_step = relative_actions_step(config)
     steps = make_default_policy_processor_steps(config, dataset_stats)
     input_steps: list[ProcessorStep] = [
         steps.rename_observations,

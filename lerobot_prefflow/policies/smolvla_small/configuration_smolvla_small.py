@@ -11,12 +11,13 @@ from dataclasses import dataclass
 from lerobot.configs import PreTrainedConfig
 from lerobot.policies.smolvla.configuration_smolvla import SmolVLAConfig
 
+from ..pi05_small.configuration_pi05_small import SmallTraining
 from .local_vlm import VLMSpec, materialize_vlm
 
 
 @PreTrainedConfig.register_subclass("smolvla_small")
 @dataclass
-class SmolVLASmallConfig(SmolVLAConfig):
+class SmolVLASmallConfig(SmallTraining, SmolVLAConfig):
     # SmolVLM text tower (the prefix; SmolVLA keeps its first `num_vlm_layers` layers).
     vlm_width: int = 64
     vlm_depth: int = 4
@@ -36,11 +37,6 @@ class SmolVLASmallConfig(SmolVLAConfig):
     resize_imgs_with_padding: tuple[int, int] = (64, 64)
     num_vlm_layers: int = 4
     expert_width_multiplier: float = 0.5
-    # A small model trains at a far higher learning rate than the 450 M one.
-    optimizer_lr: float = 1e-3
-    scheduler_warmup_steps: int = 100
-    scheduler_decay_steps: int = 3_000
-    scheduler_decay_lr: float = 1e-4
 
     def __post_init__(self):
         super().__post_init__()

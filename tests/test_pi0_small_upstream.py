@@ -1,0 +1,52 @@
+"""`pi0_small` writes its own bodies for pi0's constructors (pi0's widths are fixed variants upstream): these tests
+fail as soon as upstream builds something ours does not, as `test_pi05_small_upstream.py` does for pi05_small.
+(`smolvla_small` needs no such guard: it runs LeRobot's SmolVLA constructors unchanged.)"""
+
+from __future__ import annotations
+
+import re
+
+import pytest
+import torch
+
+from lerobot.policies.pi0.configuration_pi0 import PI0Config
+from lerobot.policies.pi0.modeling_pi0 import PaliGemmaWithExpertModel, PI0Policy, PI0Pytorch
+
+from lerobot_prefflow.policies.pi0_small.configuration_pi0_small import PI0SmallConfig
+from lerobot_prefflow.policies.pi0_small.modeling_pi0_small import PI0SmallPolicy, SmallPI0Pytorch
+from lerobot_prefflow.policies.pi05_small.modeling_pi05_small import SmallPaliGemmaWithExpertModel
+
+from .test_pi05_small_upstream import ACTIONS, FEATURES, constructor_effects
+
+PAIRS = [(PaliGemmaWithExpertModel, SmallPaliGemmaWithExpertModel), (PI0Pytorch, SmallPI0Pytorch),
+         (PI0Policy, PI0SmallPolicy)]
+
+
+@pytest.mark.parametrize(("upstream", "ours"), PAIRS, ids=lambda c: c.__name__)
+def test_our_constructor_sets_and_calls_what_upstream_does(upstream, ours):
+    up_assigned, up_called = constructor_effects(upstream)
+    our_assigned, our_called = constructor_effects(ours)
+    assert up_assigned <= our_assigned, f"{upstream.__name__}.__init__ now also sets {up_assigned - our_assigned}"
+    assert up_called <= our_called, f"{upstream.__name__}.__init__ now also calls {up_called - our_called}"
+
+
+def test_our_modules_have_upstreams_structure():
+    """Upstream's PI0Pytorch at full size on the meta device against pi0_small: same attributes, submodules,
+    parameter names (layer indices aside) and trainable set, hence the same state_dict format."""
+    with torch.device("meta"):
+        upstream = PI0Pytorch(PI0Config(device="cpu", input_features=FEATURES, output_features=ACTIONS))
+    ours = PI0SmallPolicy(PI0SmallConfig(device="cpu", input_features=FEATURES, output_features=ACTIONS)).model
+
+    def shape(module) -> tuple[set, set, set, set]:
+        return (set(vars(module)) - {"_parameters", "_buffers", "_modules"}, set(module._modules),
+                set(module._parameters), set(module._buffers))
+
+    for up, mine in ((upstream, ours), (upstream.paligemma_with_expert, ours.paligemma_with_expert)):
+        assert shape(up) == shape(mine), type(up).__name__
+
+    def names(module, trainable_only=False) -> set[str]:
+        return {re.sub(r"\.\d+\.", ".N.", n) for n, p in module.named_parameters()
+                if p.requires_grad or not trainable_only}
+
+    assert names(upstream) == names(ours)
+    assert names(upstream, True) == names(ours, True)
