@@ -94,6 +94,22 @@ def timeit_interleaved(calls: dict, repeats: int, warmup: int = 3, clock=elapsed
             for name, s in samples.items()}
 
 
+def chunk_modes(backbone, batch: dict, scorer, k: int = 10) -> dict:
+    """The timed calls of the real-size latency benchmarks, each one whole chunk (prefix pass + flow steps):
+    `base` (λ = 0, the base's own sampler), `guided` (λ = 1) and `rerank5` (5 candidates)."""
+    from lerobot_prefflow.guidance import Guidance, rerank_chunks, sample_guided_chunk
+
+    def chunk(lam: float):
+        with torch.inference_mode():
+            sample_guided_chunk(backbone, backbone.encode(batch), scorer, Guidance(lam, k))
+
+    def rerank():
+        with torch.inference_mode():
+            rerank_chunks(backbone, backbone.encode(batch), scorer, 5, k)
+
+    return {"base": lambda: chunk(0.0), "guided": lambda: chunk(1.0), "rerank5": rerank}
+
+
 def add_timings(res: dict, timings: dict) -> dict:
     """`timeit_interleaved`'s medians and ranges into a result row: `<name>_ms`, `<name>_ms_min_max`."""
     for name, t in timings.items():

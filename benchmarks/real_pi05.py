@@ -20,7 +20,7 @@ import time
 
 import torch
 
-from common import add_timings, elapsed_ms, print_and_save, timeit_interleaved
+from common import add_timings, chunk_modes, elapsed_ms, print_and_save, timeit_interleaved
 
 
 def main() -> None:
@@ -42,7 +42,7 @@ def main() -> None:
     from lerobot.policies.pi05.modeling_pi05 import PI05Policy
 
     from lerobot_prefflow.backbones.pi05 import PI05Backbone
-    from lerobot_prefflow.guidance import Guidance, rerank_chunks, sample_guided_chunk
+    from lerobot_prefflow.guidance import Guidance, sample_guided_chunk
     from lerobot_prefflow.scorer import PreferenceScorer
 
     torch.manual_seed(0)
@@ -76,15 +76,7 @@ def main() -> None:
 
     clock = cuda_elapsed_ms if device.type == "cuda" else elapsed_ms
 
-    def chunk(lam: float):
-        with torch.inference_mode():
-            sample_guided_chunk(backbone, backbone.encode(batch), scorer, Guidance(lam, 10))
-
-    def rerank():
-        with torch.inference_mode():
-            rerank_chunks(backbone, backbone.encode(batch), scorer, 5, 10)
-
-    modes = {"base": lambda: chunk(0.0), "guided": lambda: chunk(1.0), "rerank5": rerank}
+    modes = chunk_modes(backbone, batch, scorer)
     # Interleaved in a shuffled order per round, so that a slow spell of a shared machine hits every mode.
     timings = timeit_interleaved(modes, args.repeats, warmup, clock=clock)
     with torch.inference_mode():

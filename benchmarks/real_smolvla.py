@@ -21,7 +21,7 @@ import time
 
 import torch
 
-from common import add_timings, print_and_save, timeit_interleaved
+from common import add_timings, chunk_modes, print_and_save, timeit_interleaved
 
 SMOLVLM2_500M = dict(vlm_width=960, vlm_depth=32, vlm_mlp_dim=2560, vlm_heads=15, vlm_kv_heads=5, head_dim=64,
                      vision_width=768, vision_depth=12, vision_mlp_dim=3072, vision_heads=12, vision_patch_size=16,
@@ -40,7 +40,6 @@ def main() -> None:
     from lerobot.configs import FeatureType, PolicyFeature
 
     from lerobot_prefflow.backbones.smolvla import SmolVLABackbone
-    from lerobot_prefflow.guidance import Guidance, rerank_chunks, sample_guided_chunk
     from lerobot_prefflow.policies.smolvla_small.configuration_smolvla_small import SmolVLASmallConfig
     from lerobot_prefflow.policies.smolvla_small.modeling_smolvla_small import SmolVLASmallPolicy
     from lerobot_prefflow.scorer import PreferenceScorer
@@ -62,19 +61,11 @@ def main() -> None:
     batch["observation.language.tokens"] = torch.randint(0, 1000, (1, 48))
     batch["observation.language.attention_mask"] = torch.ones(1, 48, dtype=torch.bool)
 
-    def chunk(lam: float):
-        with torch.inference_mode():
-            sample_guided_chunk(backbone, backbone.encode(batch), scorer, Guidance(lam, 10))
-
-    def rerank():
-        with torch.inference_mode():
-            rerank_chunks(backbone, backbone.encode(batch), scorer, 5, 10)
-
     def prefix():
         with torch.inference_mode():
             backbone.encode(batch)
 
-    modes = {"base": lambda: chunk(0.0), "guided": lambda: chunk(1.0), "rerank5": rerank, "prefix": prefix}
+    modes = {**chunk_modes(backbone, batch, scorer), "prefix": prefix}
     timings = timeit_interleaved(modes, args.repeats, args.warmup)  # shuffled order each round
     with torch.inference_mode():
         prefix_tokens = int(backbone.encode(batch).tokens.shape[1])

@@ -64,6 +64,13 @@ def test_our_modules_have_upstreams_structure():
         upstream = PI05Pytorch(PI05Config(device="cpu", input_features=FEATURES, output_features=ACTIONS))
     ours = PI05SmallPolicy(PI05SmallConfig(device="cpu", input_features=FEATURES, output_features=ACTIONS)).model
 
+    assert_same_structure(upstream, ours)
+
+
+def assert_same_structure(upstream, ours) -> None:
+    """The same attributes, submodules, buffers and parameter names (layer indices aside), hence the same
+    state_dict format, and the same trainable parameters, in the model and in its two towers."""
+
     def shape(module) -> tuple[set, set, set, set]:
         return (set(vars(module)) - {"_parameters", "_buffers", "_modules"}, set(module._modules),
                 set(module._parameters), set(module._buffers))
@@ -71,9 +78,9 @@ def test_our_modules_have_upstreams_structure():
     for up, mine in ((upstream, ours), (upstream.paligemma_with_expert, ours.paligemma_with_expert)):
         assert shape(up) == shape(mine), type(up).__name__
 
-    def names(module) -> set[str]:
-        return {re.sub(r"\.\d+\.", ".N.", name) for name, _ in module.named_parameters()}
+    def names(module, trainable_only: bool = False) -> set[str]:
+        return {re.sub(r"\.\d+\.", ".N.", n) for n, p in module.named_parameters()
+                if p.requires_grad or not trainable_only}
 
     assert names(upstream) == names(ours)
-    trainable = {re.sub(r"\.\d+\.", ".N.", n) for n, p in upstream.named_parameters() if p.requires_grad}
-    assert trainable == {re.sub(r"\.\d+\.", ".N.", n) for n, p in ours.named_parameters() if p.requires_grad}
+    assert names(upstream, True) == names(ours, True)

@@ -4,8 +4,6 @@ fail as soon as upstream builds something ours does not, as `test_pi05_small_ups
 
 from __future__ import annotations
 
-import re
-
 import pytest
 import torch
 
@@ -16,7 +14,7 @@ from lerobot_prefflow.policies.pi0_small.configuration_pi0_small import PI0Small
 from lerobot_prefflow.policies.pi0_small.modeling_pi0_small import PI0SmallPolicy, SmallPI0Pytorch
 from lerobot_prefflow.policies.pi05_small.modeling_pi05_small import SmallPaliGemmaWithExpertModel
 
-from .test_pi05_small_upstream import ACTIONS, FEATURES, constructor_effects
+from .test_pi05_small_upstream import ACTIONS, FEATURES, assert_same_structure, constructor_effects
 
 PAIRS = [(PaliGemmaWithExpertModel, SmallPaliGemmaWithExpertModel), (PI0Pytorch, SmallPI0Pytorch),
          (PI0Policy, PI0SmallPolicy)]
@@ -31,22 +29,9 @@ def test_our_constructor_sets_and_calls_what_upstream_does(upstream, ours):
 
 
 def test_our_modules_have_upstreams_structure():
-    """Upstream's PI0Pytorch at full size on the meta device against pi0_small: same attributes, submodules,
-    parameter names (layer indices aside) and trainable set, hence the same state_dict format."""
+    """Upstream's PI0Pytorch, built at full size on the meta device (no memory), against pi0_small."""
     with torch.device("meta"):
         upstream = PI0Pytorch(PI0Config(device="cpu", input_features=FEATURES, output_features=ACTIONS))
     ours = PI0SmallPolicy(PI0SmallConfig(device="cpu", input_features=FEATURES, output_features=ACTIONS)).model
 
-    def shape(module) -> tuple[set, set, set, set]:
-        return (set(vars(module)) - {"_parameters", "_buffers", "_modules"}, set(module._modules),
-                set(module._parameters), set(module._buffers))
-
-    for up, mine in ((upstream, ours), (upstream.paligemma_with_expert, ours.paligemma_with_expert)):
-        assert shape(up) == shape(mine), type(up).__name__
-
-    def names(module, trainable_only=False) -> set[str]:
-        return {re.sub(r"\.\d+\.", ".N.", n) for n, p in module.named_parameters()
-                if p.requires_grad or not trainable_only}
-
-    assert names(upstream) == names(ours)
-    assert names(upstream, True) == names(ours, True)
+    assert_same_structure(upstream, ours)

@@ -75,9 +75,14 @@ def make_pi05_small_pre_post_processors(
         ),
         steps.to_device,
     ]
-    output_steps: list[ProcessorStep] = [
+    return make_policy_processor_pipelines(input_steps=input_steps,
+                                           output_steps=absolute_output_steps(steps, config, relative_step))
+
+
+def absolute_output_steps(steps, config, relative_step) -> list[ProcessorStep]:
+    """pi05's and pi0's output pipeline: unnormalise, back to absolute actions, to the CPU."""
+    return [
         steps.unnormalize,
         AbsoluteActionsProcessorStep(enabled=config.use_relative_actions, relative_step=relative_step),
         steps.to_cpu,
     ]
-    return make_policy_processor_pipelines(input_steps=input_steps, output_steps=output_steps)

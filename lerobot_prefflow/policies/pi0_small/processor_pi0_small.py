@@ -3,13 +3,16 @@ prompt tokenizer built in code (`pi05_small`'s) instead of PaliGemma's, so nothi
 
 from lerobot.policies.pi0.processor_pi0 import Pi0NewLineProcessor
 from lerobot.processor import (
-    AbsoluteActionsProcessorStep,
     ProcessorStep,
     make_default_policy_processor_steps,
     make_policy_processor_pipelines,
 )
 
-from ..pi05_small.processor_pi05_small import LocalPromptTokenizerProcessorStep, relative_actions_step
+from ..pi05_small.processor_pi05_small import (
+    LocalPromptTokenizerProcessorStep,
+    absolute_output_steps,
+    relative_actions_step,
+)
 from .configuration_pi0_small import PI0SmallConfig
 
 
@@ -26,9 +29,5 @@ def make_pi0_small_pre_post_processors(config: PI0SmallConfig, dataset_stats=Non
         relative_step,
         steps.normalize,
     ]
-    output_steps: list[ProcessorStep] = [
-        steps.unnormalize,
-        AbsoluteActionsProcessorStep(enabled=config.use_relative_actions, relative_step=relative_step),
-        steps.to_cpu,
-    ]
-    return make_policy_processor_pipelines(input_steps=input_steps, output_steps=output_steps)
+    return make_policy_processor_pipelines(input_steps=input_steps,
+                                           output_steps=absolute_output_steps(steps, config, relative_step))
