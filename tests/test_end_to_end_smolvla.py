@@ -50,5 +50,8 @@ def test_lerobot_train_trains_smolvla_small_into_a_prefflow_base(tmp_path):
          "--batch_size=4", *TRAIN_FLAGS], cwd=tmp_path)
     ckpt = tmp_path / "out" / "checkpoints" / "last" / "pretrained_model"
     assert json.loads((ckpt / "config.json").read_text())["type"] == "smolvla_small"
+    steps = json.loads((ckpt / "policy_preprocessor.json").read_text())["steps"]
+    tokenizer = next(s for s in steps if s["registry_name"] == "smolvla_small_tokenizer_processor")
+    assert tokenizer["config"].get("tokenizer_name") is None  # rebuilt from code on load: no local path recorded
     policy = make_policy(ckpt)
     assert type(policy.backbone).__name__ == "SmolVLABackbone" and policy.backbone.action_dim == 4
