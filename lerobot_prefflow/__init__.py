@@ -19,6 +19,7 @@ from .policies.pi05_small import PI05SmallConfig
 from .policies.pi05_small import processor_pi05_small as _pi05_small_processors  # noqa: F401  (registers steps)
 from .policies.pi0_small import PI0SmallConfig
 from .policies.smolvla_small import SmolVLASmallConfig
+from .policies.smolvla_small import processor_smolvla_small as _smolvla_small_processors  # noqa: F401  (registers steps)
 from .policies.prefflow import PrefflowConfig
 from .policies.prefflow import processor_prefflow as _prefflow_processors  # noqa: F401  (registers steps)
 from .sim import config_robot as _sim_robot  # noqa: F401  (registers --robot.type=prefflow_sim)
