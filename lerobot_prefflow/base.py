@@ -201,7 +201,8 @@ def supported_base_config(config: PreTrainedConfig) -> PreTrainedConfig:
             f"`{config.type}` policy. Train or pick a checkpoint of one of those types as the base."
         )
     if getattr(config, "use_relative_actions", False):
-        raise BaseResolutionError(f"prefflow does not support {family} bases trained with `use_relative_actions=true`.")
+        raise BaseResolutionError(
+            f"prefflow does not support {family} bases trained with `use_relative_actions=true`.")
     for flag in ("use_visual_memory", "use_proprioceptive_memory"):
         if getattr(config, flag, False):
             raise BaseResolutionError(f"prefflow does not support pi05 memory (MEM); the base sets `{flag}=true`.")

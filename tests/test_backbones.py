@@ -65,8 +65,9 @@ def test_guidance_leaves_smolvlas_kv_cache_intact(smolvla_dir):
     scorer, guidance = TargetScorer(torch.full((1, 10, ACTION_DIM), 0.5)), Guidance(5.0, 10)
     first = sample_guided_chunk(backbone, encoded, scorer, guidance, noise=fixed_noise())
     second = sample_guided_chunk(backbone, encoded, scorer, guidance, noise=fixed_noise())
-    through = sample_guided_chunk(backbone, encoded, scorer, Guidance(5.0, 10, through_velocity=True),
-                                  noise=fixed_noise())
+    with torch.inference_mode():  # as lerobot-eval samples; ∇ through the velocity still works
+        through = sample_guided_chunk(backbone, backbone.encode(batch), scorer,
+                                      Guidance(5.0, 10, through_velocity=True), noise=fixed_noise())
     rerank_chunks(backbone, encoded, scorer, 2, 10, noise=torch.randn(2 * B, 50, 32))
     fresh = sample_guided_chunk(backbone, backbone.encode(batch), scorer, guidance, noise=fixed_noise())
     assert torch.equal(first, second) and torch.equal(first, fresh)

@@ -45,7 +45,7 @@ class DemoArgs:
 
 @dataclass
 class PolicyArgs:
-    # The frozen base (pi05 family): a `pretrained_model` folder or a Hub id. The same base the scorer guides.
+    # The frozen base (pi05, pi0 or SmolVLA; backbones/registry.py): a `pretrained_model` folder or a Hub id. The same base the scorer guides.
     path: str | None = None
     revision: str | None = None
     # Default: this process's accelerate device (cuda:<local rank>, or cpu).

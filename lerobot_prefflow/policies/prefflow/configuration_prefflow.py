@@ -183,7 +183,8 @@ class PrefflowConfig(PreTrainedConfig):
     def validate_features(self) -> None:
         if not self.base_path:
             raise ValueError(
-                "prefflow needs a frozen base policy: pass `--policy.base_path=<pi05 checkpoint folder or Hub id>`."
+                "prefflow needs a frozen base policy: pass `--policy.base_path=<pi05, pi0 or SmolVLA checkpoint folder "
+                "or Hub id>`."
             )
 
     def get_optimizer_preset(self) -> AdamWConfig:
