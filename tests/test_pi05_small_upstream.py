@@ -51,6 +51,11 @@ def constructor_effects(cls) -> tuple[set[str], set[str]]:
 
 @pytest.mark.parametrize(("upstream", "ours"), PAIRS, ids=lambda c: c.__name__)
 def test_our_constructor_sets_and_calls_what_upstream_does(upstream, ours):
+    assert_constructor_mirrors(upstream, ours)
+
+
+def assert_constructor_mirrors(upstream, ours) -> None:
+    """`ours.__init__` sets every attribute and calls every method on self that `upstream.__init__` does."""
     up_assigned, up_called = constructor_effects(upstream)
     our_assigned, our_called = constructor_effects(ours)
     assert up_assigned <= our_assigned, f"{upstream.__name__}.__init__ now also sets {up_assigned - our_assigned}"

@@ -14,7 +14,7 @@ from lerobot_prefflow.policies.pi0_small.configuration_pi0_small import PI0Small
 from lerobot_prefflow.policies.pi0_small.modeling_pi0_small import PI0SmallPolicy, SmallPI0Pytorch
 from lerobot_prefflow.policies.pi05_small.modeling_pi05_small import SmallPaliGemmaWithExpertModel
 
-from .test_pi05_small_upstream import ACTIONS, FEATURES, assert_same_structure, constructor_effects
+from .test_pi05_small_upstream import ACTIONS, FEATURES, assert_constructor_mirrors, assert_same_structure
 
 PAIRS = [(PaliGemmaWithExpertModel, SmallPaliGemmaWithExpertModel), (PI0Pytorch, SmallPI0Pytorch),
          (PI0Policy, PI0SmallPolicy)]
@@ -22,10 +22,7 @@ PAIRS = [(PaliGemmaWithExpertModel, SmallPaliGemmaWithExpertModel), (PI0Pytorch,
 
 @pytest.mark.parametrize(("upstream", "ours"), PAIRS, ids=lambda c: c.__name__)
 def test_our_constructor_sets_and_calls_what_upstream_does(upstream, ours):
-    up_assigned, up_called = constructor_effects(upstream)
-    our_assigned, our_called = constructor_effects(ours)
-    assert up_assigned <= our_assigned, f"{upstream.__name__}.__init__ now also sets {up_assigned - our_assigned}"
-    assert up_called <= our_called, f"{upstream.__name__}.__init__ now also calls {up_called - our_called}"
+    assert_constructor_mirrors(upstream, ours)
 
 
 def test_our_modules_have_upstreams_structure():
