@@ -3,7 +3,7 @@
 The scorer, the losses and the sampler only need four things from the base: encode an observation once
 (conditioning tokens + mask, plus whatever the sampler reuses), the velocity at (x_t, t), the time convention, and
 which action dims are real. Each supported LeRobot policy gets an adapter that provides them by calling the
-policy's own code (`pi05.py`).
+policy's own code (`pi05.py`, `pi0.py`, `smolvla.py`; chosen by `registry.py`).
 """
 
 from __future__ import annotations
@@ -34,7 +34,8 @@ class EncodedObservation:
     Attributes:
         tokens: (B, P, D) float32 conditioning tokens Z_s read by the scorer.
         mask: (B, P) bool, True for valid tokens (m_s).
-        sampler_state: whatever the base's velocity needs again (pi05: prefix pad mask + KV cache).
+        sampler_state: whatever the base's velocity needs again (pi05, SmolVLA: prefix pad mask + KV cache;
+            pi0: also the state).
     """
 
     tokens: Tensor
