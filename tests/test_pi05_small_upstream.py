@@ -51,6 +51,11 @@ def constructor_effects(cls) -> tuple[set[str], set[str]]:
 
 @pytest.mark.parametrize(("upstream", "ours"), PAIRS, ids=lambda c: c.__name__)
 def test_our_constructor_sets_and_calls_what_upstream_does(upstream, ours):
+    assert_constructor_mirrors(upstream, ours)
+
+
+def assert_constructor_mirrors(upstream, ours) -> None:
+    """`ours.__init__` sets every attribute and calls every method on self that `upstream.__init__` does."""
     up_assigned, up_called = constructor_effects(upstream)
     our_assigned, our_called = constructor_effects(ours)
     assert up_assigned <= our_assigned, f"{upstream.__name__}.__init__ now also sets {up_assigned - our_assigned}"
@@ -64,6 +69,13 @@ def test_our_modules_have_upstreams_structure():
         upstream = PI05Pytorch(PI05Config(device="cpu", input_features=FEATURES, output_features=ACTIONS))
     ours = PI05SmallPolicy(PI05SmallConfig(device="cpu", input_features=FEATURES, output_features=ACTIONS)).model
 
+    assert_same_structure(upstream, ours)
+
+
+def assert_same_structure(upstream, ours) -> None:
+    """The same attributes, submodules, buffers and parameter names (layer indices aside), hence the same
+    state_dict format, and the same trainable parameters, in the model and in its two towers."""
+
     def shape(module) -> tuple[set, set, set, set]:
         return (set(vars(module)) - {"_parameters", "_buffers", "_modules"}, set(module._modules),
                 set(module._parameters), set(module._buffers))
@@ -71,9 +83,9 @@ def test_our_modules_have_upstreams_structure():
     for up, mine in ((upstream, ours), (upstream.paligemma_with_expert, ours.paligemma_with_expert)):
         assert shape(up) == shape(mine), type(up).__name__
 
-    def names(module) -> set[str]:
-        return {re.sub(r"\.\d+\.", ".N.", name) for name, _ in module.named_parameters()}
+    def names(module, trainable_only: bool = False) -> set[str]:
+        return {re.sub(r"\.\d+\.", ".N.", n) for n, p in module.named_parameters()
+                if p.requires_grad or not trainable_only}
 
     assert names(upstream) == names(ours)
-    trainable = {re.sub(r"\.\d+\.", ".N.", n) for n, p in upstream.named_parameters() if p.requires_grad}
-    assert trainable == {re.sub(r"\.\d+\.", ".N.", n) for n, p in ours.named_parameters() if p.requires_grad}
+    assert names(upstream, True) == names(ours, True)
