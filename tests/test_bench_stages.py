@@ -91,11 +91,11 @@ def test_seed_flag_sets_the_training_seed_and_its_own_workdir(tmp_path, monkeypa
         return {}
 
     monkeypatch.setattr(bench, "run_task", fake_run_task)
-    assert prefflow_bench.main(["--preset=quick", "--seed=3", "--stage=demos"]) == 0
-    assert seen == {"seeds": (3,), "workdir": (tmp_path / "outputs" / "bench" / "quick_seed3").resolve(),
+    assert prefflow_bench.main(["--preset=toy", "--seed=3", "--stage=demos"]) == 0
+    assert seen == {"seeds": (3,), "workdir": (tmp_path / "outputs" / "bench" / "toy_seed3").resolve(),
                     "until": "demos"}
     with pytest.raises(SystemExit) as exc:
-        prefflow_bench.main(["--preset=quick", "--seed=-1"])
+        prefflow_bench.main(["--preset=toy", "--seed=-1"])
     assert exc.value.code == 2
     assert "--seed -1" in capsys.readouterr().err
 
@@ -103,7 +103,7 @@ def test_seed_flag_sets_the_training_seed_and_its_own_workdir(tmp_path, monkeypa
 def test_jobs_build_tasks_in_worker_processes_then_read_them_from_the_cache(tmp_path):
     from lerobot_prefflow.scripts import prefflow_bench
 
-    args = ["--preset=quick", "--tasks=usb,sata", "--jobs=2", "--stage=demos", f"--workdir={tmp_path}"]
+    args = ["--preset=toy", "--tasks=usb,sata", "--jobs=2", "--stage=demos", f"--workdir={tmp_path}"]
     assert prefflow_bench.main(args) == 0
     for task in ("usb", "sata"):
         record = json.loads((tmp_path / task / "demos" / "stage.json").read_text())
@@ -142,7 +142,7 @@ def test_a_worker_records_video_with_forked_encoders_and_shares_the_cores_among_
     running = multiprocessing.get_context("spawn").Value("i", 1)  # another task is being built
     try:
         parallel.init_worker(running)
-        parallel.build_task_in_worker(PRESETS["quick"], tmp_path, (), "usb", "demos")
+        parallel.build_task_in_worker(PRESETS["toy"], tmp_path, (), "usb", "demos")
         assert signal.getsignal(signal.SIGTERM) is parallel.exit_on_signal
         assert running.value == 1  # this task counted itself in and out
         assert os.environ["OMP_NUM_THREADS"] == "2" and torch.get_num_threads() == 2
@@ -163,7 +163,7 @@ def test_a_stopped_parallel_run_records_its_wall_time_and_stops_its_workers(tmp_
     import sys
     import time
 
-    cmd = [sys.executable, "-m", "lerobot_prefflow.scripts.prefflow_bench", "--preset=quick", "--tasks=usb,sata",
+    cmd = [sys.executable, "-m", "lerobot_prefflow.scripts.prefflow_bench", "--preset=toy", "--tasks=usb,sata",
            "--jobs=2", "--stage=base", f"--workdir={tmp_path}"]
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                             env=dict(os.environ, HF_HUB_OFFLINE="1"))

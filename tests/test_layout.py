@@ -144,16 +144,17 @@ make_env("usb")
     assert "pip install 'lerobot_policy_prefflow[sim]'" in proc.stderr
 
 
-def test_the_wheel_carries_cards_configs_and_entry_points(tmp_path):
+def test_the_wheel_carries_cards_configs_shipped_bases_and_entry_points(tmp_path):
     root = PACKAGE.parent
     proc = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q",
                            "-w", str(tmp_path), str(root)], capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr[-3000:]
     (wheel,) = tmp_path.glob("lerobot_policy_prefflow-*.whl")
     names = set(zipfile.ZipFile(wheel).namelist())
-    shipped = {p.relative_to(root).as_posix() for folder in ("hub_cards", "configs")
+    shipped = {p.relative_to(root).as_posix() for folder in ("hub_cards", "configs", "shipped_bases")
                for p in (PACKAGE / folder).rglob("*") if p.is_file()}
     assert shipped and shipped <= names
+    assert {f"lerobot_prefflow/shipped_bases/usb/{name}" for name in ("provenance.json", "model.safetensors")} <= names
     assert "lerobot_prefflow/py.typed" in names and "lerobot_policy_prefflow/__init__.py" in names
     (entry_points,) = [n for n in names if n.endswith("entry_points.txt")]
     text = zipfile.ZipFile(wheel).read(entry_points).decode()

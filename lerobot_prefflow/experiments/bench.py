@@ -68,6 +68,7 @@ def aggregate(preset: Preset, per_task: dict[str, dict]) -> dict:
         "latency": first.get("latency", {}), "latency_task": tasks[0],
         "videos": [v for t in tasks for v in per_task[t].get("videos", [])],
         "data": {t: per_task[t].get("data", {}) for t in tasks},
+        "shipped_bases": {t: per_task[t]["shipped_base"] for t in tasks if "shipped_base" in per_task[t]},
     }
 
 

@@ -27,6 +27,10 @@ class Preset:
     latency_repeats: int = 30
     videos: int = 1  # frozen-vs-guided episode videos per task
     ablations: bool = True  # False: Table I only (frozen, Intervention BC, QGF, PreferenceFlow)
+    baselines: bool = True  # False: no Intervention BC or QGF (Table I is the frozen base against PreferenceFlow)
+    # True: the base stage loads the package's trained base of each task (shipped_base.py) instead of training
+    # one; `demos`, recorded all the same, then only give the pairs their zero-gradient anchors.
+    shipped_base: bool = False
     gate_drift_after: int | None = None  # takeover gate: steps before "drifting away" counts (None: the sim's)
     # Euler steps of the deployed sampler, the same for every method (frozen, BC, QGF, PreferenceFlow): pi05's
     # default. The 1-step benchmark of docs/results.md §2e–§0e predates the base fix of docs/flow_steps_base.md
@@ -44,12 +48,13 @@ class Preset:
 
 
 PRESETS: dict[str, Preset] = {
-    # Minutes on a laptop CPU: every stage and every table, at toy sizes (numbers are not meaningful).
+    # The frozen base against PreferenceFlow on USB, in about 10 minutes on 2 CPU cores: the base is the `main`
+    # preset's (50 demos, 1,500 steps), shipped in the package (shipped_base.py), so the run starts at the takeovers.
     "quick": Preset(
-        name="quick", tasks=("usb",), demos=4, base_steps=20, base_batch=8, takeover_episodes=4,
-        failed_rollouts=2, scorer_steps=10, scorer_batch=8, bc_steps=5, val_episodes=1, eval_episodes=2,
-        guidance_grid=(0.5, 2.0), data_sizes=(0, 2, 4), episode_length=60, gate_drift_after=20, latency_repeats=5,
-        expected_minutes=6,
+        name="quick", tasks=("usb",), demos=50, base_steps=1500, base_batch=32, takeover_episodes=20,
+        failed_rollouts=0, scorer_steps=400, scorer_batch=32, bc_steps=0, val_episodes=10, eval_episodes=20,
+        guidance_grid=(0.5, 1.0), data_sizes=(0, 20), latency_repeats=10, ablations=False, baselines=False,
+        shipped_base=True, expected_minutes=10,
     ),
     # The paper's protocol (50 demos, 50 takeover episodes, 50 trials per task and method). On 2 CPU cores, with
     # two tasks built at a time, seed 2 ran from nothing in 105 min (docs/results.md §0d), before QGF's rollouts
@@ -61,7 +66,32 @@ PRESETS: dict[str, Preset] = {
         data_sizes=(0, 10, 20, 30, 40, 50), expected_minutes=117,  # seed 2, docs/results.md §0e
     ),
 }
+# Every stage and every table at toy sizes, the base trained for real (20 steps): a check that the whole pipeline runs,
+# in minutes; its numbers are meaningless.
+PRESETS["toy"] = Preset(
+    name="toy", tasks=("usb",), demos=4, base_steps=20, base_batch=8, takeover_episodes=4, failed_rollouts=2,
+    scorer_steps=10, scorer_batch=8, bc_steps=5, val_episodes=1, eval_episodes=2, guidance_grid=(0.5, 2.0),
+    data_sizes=(0, 2, 4), episode_length=60, gate_drift_after=20, latency_repeats=5, expected_minutes=6,
+)
 # Table I of the paper protocol only, on one task: what fits in about an hour on 2 CPU cores.
 PRESETS["main"] = Preset(**{**PRESETS["paper"].to_dict(), "name": "main", "tasks": ("usb",),
                             "ablations": False, "data_sizes": (0, 50),
                             "val_episodes": 10, "expected_minutes": 60})
+
+
+def with_overrides(preset: Preset, settings: list[str]) -> Preset:
+    """`preset` with `KEY=VALUE` settings (JSON values; lists become tuples), e.g. a smaller run of the same stages."""
+    import json
+
+    fields = set(preset.to_dict()) - {"name"}
+    changes = {}
+    for setting in settings:
+        key, sep, value = setting.partition("=")
+        if not sep or key not in fields:
+            raise ValueError(f"--set {setting!r}: give KEY=VALUE with KEY one of {', '.join(sorted(fields))}")
+        try:
+            parsed = json.loads(value)
+        except json.JSONDecodeError:
+            parsed = value  # a bare word, e.g. a task name
+        changes[key] = tuple(parsed) if isinstance(parsed, list) else parsed
+    return Preset(**{**preset.to_dict(), **changes})

@@ -31,7 +31,10 @@ def run_task(bench: Benchmark, task: str, until: str, measure_latency_now: bool 
     demos = bench.demos(task)
     if until == "demos":
         return out
-    base = bench.deployed_base(task, bench.base(task, demos))
+    trained = bench.base(task, demos)
+    if p.shipped_base:
+        out["shipped_base"] = {k: trained.info.get(k) for k in ("sha256", "trained_by", "sim_version")}
+    base = bench.deployed_base(task, trained)
     if until == "base":
         return out
     takeovers = bench.takeovers(task, base)
@@ -53,10 +56,11 @@ def run_task(bench: Benchmark, task: str, until: str, measure_latency_now: bool 
                                       episodes=episodes_for_data_size(pairs.path / "dataset", n), label=f"data{n}")
     if until == "scorers":
         return out
-    bc = bench.intervention_bc(task, base, takeovers, demos, seed)
-    qgf = bench.qgf(task, base, demos, seed)
-    out["data"].update(qgf_rollouts=qgf.info.get("rollout_episodes"),
-                       qgf_failed_rollouts=qgf.info.get("failed_rollouts_used"))
+    if p.baselines:
+        bc = bench.intervention_bc(task, base, takeovers, demos, seed)
+        qgf = bench.qgf(task, base, demos, seed)
+        out["data"].update(qgf_rollouts=qgf.info.get("rollout_episodes"),
+                           qgf_failed_rollouts=qgf.info.get("failed_rollouts_used"))
     if until == "baselines":
         return out
 
@@ -74,9 +78,10 @@ def run_task(bench: Benchmark, task: str, until: str, measure_latency_now: bool 
         return res.info
 
     report("frozen", base)
-    report("interv_bc", bc)
-    lam_qgf, _ = choose_lambda(bench, task, qgf, "qgf", grid)
-    report("qgf", qgf, {"guidance_weight": lam_qgf})
+    if p.baselines:
+        report("interv_bc", bc)
+        lam_qgf, _ = choose_lambda(bench, task, qgf, "qgf", grid)
+        report("qgf", qgf, {"guidance_weight": lam_qgf})
     lam, sweep = choose_lambda(bench, task, scorers["full"], "prefflow", grid)
     out["chosen_lambda"] = lam
     out["validation_sweep"] = sweep

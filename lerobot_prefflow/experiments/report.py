@@ -65,8 +65,12 @@ def write_report(results: dict, out_md: Path, out_json: Path, figures_dir: Path,
           f"λ chosen on {results['preset']['val_episodes']} validation episodes per task from "
           f"{list(results['preset']['guidance_grid'])}.  ",
           "Cells: success % [95 % Wilson interval]; Mean is the arithmetic mean over tasks.", ""]
-    if results["preset"]["name"] == "quick":
-        md += ["> The quick preset checks that every stage runs; its toy sizes make the numbers meaningless.", ""]
+    if results["preset"]["name"] == "toy":
+        md += ["> The toy preset checks that every stage runs; its toy sizes make the numbers meaningless.", ""]
+    for t, base in results.get("shipped_bases", {}).items():  # a base that this run did not train
+        md += [f"Base ({t}): shipped with the package, sha256 `{base['sha256'][:16]}…`, trained by "
+               f"`{base['trained_by']}` (provenance: `lerobot_prefflow/shipped_bases/{t}/provenance.json`).  "]
+    md += [""] if results.get("shipped_bases") else []
     md += ["## Table I: main results", ""]
     md += table([(METHOD_NAMES[m], r.get(m, {})) for m in ("frozen", "interv_bc", "qgf", "prefflow")], tasks,
                 delta_vs=r.get("frozen", {}))

@@ -1,6 +1,7 @@
 """`prefflow-bench`: run the simulated reproduction of the paper end to end (or one stage), resumably.
 
-    prefflow-bench --preset=quick                 # minutes: every stage and table at toy sizes
+    prefflow-bench --preset=quick                 # ~10 min: the shipped base against PreferenceFlow on USB
+    prefflow-bench --preset=toy                   # minutes: every stage and table at toy sizes
     prefflow-bench --preset=paper                 # the paper's protocol on the four simulated tasks
     prefflow-bench --preset=paper --tasks=usb --stage=base   # one stage alone (its inputs are built if missing)
     prefflow-bench --preset=paper --jobs=1        # one task after the other (default: tasks in parallel, a
@@ -22,7 +23,7 @@ from pathlib import Path
 from ..experiments.bench import STAGES, run_benchmark, summary_lines
 from ..experiments.console import Console
 from ..experiments.parallel import usable_cores
-from ..experiments.presets import PRESETS, Preset
+from ..experiments.presets import PRESETS, Preset, with_overrides
 from ..sim.tasks import TASKS
 
 
@@ -48,6 +49,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--docs", type=Path, default=None,
                         help="where results.md, results.json and figures go (default: docs/paper/ for paper, "
                              "<workdir>/docs otherwise)")
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                        help="change one of the preset's settings (repeatable; JSON values), e.g. --set "
+                             "eval_episodes=50 --set guidance_grid=[0.5,1]; the stages it changes are rebuilt")
     parser.add_argument("--verbose", action="store_true",
                         help="every log line on the terminal (default: a line per task and stage kind; the rest in "
                              "<workdir>/bench.log and each stage's stage.log)")
@@ -60,6 +64,10 @@ def main(argv: list[str] | None = None) -> int:
         if unknown:
             parser.error(f"--tasks {sorted(unknown)}: unknown task; choose from {', '.join(TASKS)}")
         preset = Preset(**{**preset.to_dict(), "tasks": tuple(args.tasks.split(","))})
+    try:
+        preset = with_overrides(preset, args.set)
+    except ValueError as err:
+        parser.error(str(err))
     run_name = preset.name
     if args.seed is not None:
         if args.seed < 0:

@@ -1,0 +1,101 @@
+"""The committed command that makes a shipped base (see `shipped_base.py`):
+
+    python -m lerobot_prefflow.experiments.ship_base --preset=main --task=usb --workdir=outputs/bench/main
+
+builds that preset's base stage for the task (or reads it from its cache: a finished `prefflow-bench --preset=main`
+run's workdir) and copies its checkpoint into the package with its provenance: the commands, git commit, preset
+settings, seed, data sizes, final training loss and the sha256 fingerprint the quick benchmark checks.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import shlex
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+from lerobot_prefflow.atomic import replace_folder
+from lerobot_prefflow.package_data import PACKAGE_ROOT
+from lerobot_prefflow.sim import SIM_VERSION
+
+from .pipeline import BASE_CONFIG, Benchmark, _last_metrics
+from .presets import PRESETS, Preset
+from .shipped_base import PROVENANCE, SHIPPED_ROOT, fingerprint
+
+
+def _git_commit() -> dict:
+    """The repository's commit (and whether its tree had changes) when the base was shipped; None outside git."""
+    def git(*args: str) -> str | None:
+        proc = subprocess.run(["git", "-C", str(PACKAGE_ROOT), *args], capture_output=True, text=True)
+        return proc.stdout.strip() if proc.returncode == 0 else None
+
+    # Changes to the package's code (the shipped bases aside) mean the commit alone does not reproduce the base.
+    return {"git_commit": git("rev-parse", "HEAD"),
+            "git_dirty": bool(git("status", "--porcelain", "--", ".", ":!shipped_bases"))}
+
+
+def ship(preset: Preset, task: str, workdir: Path, root: Path = SHIPPED_ROOT, argv: list[str] | None = None
+         ) -> Path:
+    """Build (or read from its cache) `preset`'s base stage for `task` in `workdir` and copy it into `root`."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
+
+    preset_name = preset.name
+    if preset.shipped_base:
+        raise ValueError(f"--preset={preset_name} loads a shipped base rather than training one: ship the base of a "
+                         "preset that trains its own (main or paper).")
+    preset = Preset(**{**preset.to_dict(), "tasks": (task,)})
+    bench = Benchmark(preset, workdir)
+    demos = bench.demos(task)
+    base = bench.base(task, demos)
+    model = (base.path / "model").resolve()
+    meta = LeRobotDatasetMetadata(f"local/demos_{task}", root=demos.path / "dataset")
+    stage = json.loads((base.path / "stage.json").read_text())
+    commit = _git_commit()
+    tmp = Path(root) / f".{task}.partial"
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    tmp.mkdir(parents=True)
+    for path in sorted(model.iterdir()):
+        if path.is_file():
+            shutil.copy(path, tmp / path.name)
+    record = {
+        "task": task,
+        "command": f"prefflow-bench --preset={preset_name} --tasks={task} --stage=base --workdir={workdir}",
+        "ship_command": "python -m lerobot_prefflow.experiments.ship_base "
+                        + " ".join(shlex.quote(a) for a in (argv if argv is not None else sys.argv[1:])),
+        **commit, "sim_version": SIM_VERSION, "preset": preset_name, "seed": preset.training_seeds[0],
+        "base_config": json.loads(BASE_CONFIG.read_text()),
+        "training": {"steps": preset.base_steps, "batch_size": preset.base_batch,
+                     "seconds": stage["info"].get("seconds"),
+                     "final_metrics": _last_metrics(base.path / "train_base.log")},
+        "data": {"demos": meta.total_episodes, "frames": meta.total_frames, "image_size": preset.image_size,
+                 "episode_length": preset.episode_length, "demos_stage_key": demos.key},
+        "base_stage_key": base.key,
+        "files": {p.name: p.stat().st_size for p in sorted(tmp.iterdir())},
+        "sha256": fingerprint(tmp),
+    }
+    (tmp / PROVENANCE).write_text(json.dumps(record, indent=2) + "\n")
+    return replace_folder(tmp, Path(root) / task)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--preset", default="main", choices=sorted(PRESETS), help="the preset whose base is shipped (default: main)")
+    parser.add_argument("--task", default="usb")
+    parser.add_argument("--workdir", type=Path, default=Path("outputs/bench/main"),
+                        help="that preset's prefflow-bench workdir (its base stage is built there if missing)")
+    parser.add_argument("--root", type=Path, default=SHIPPED_ROOT, help="where shipped bases go (the package's)")
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
+    folder = ship(PRESETS[args.preset], args.task, args.workdir.resolve(), args.root, argv)
+    record = json.loads((folder / PROVENANCE).read_text())
+    print(f"shipped {folder} ({sum(record['files'].values()) / 1e6:.1f} MB, sha256 {record['sha256'][:16]}…)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
