@@ -18,7 +18,7 @@ import pytest
 BIN = Path(sys.executable).parent
 SMALLER = ["--set=demos=4", "--set=takeover_episodes=4", "--set=scorer_steps=10", "--set=scorer_batch=8",
            "--set=val_episodes=2", "--set=eval_episodes=4", "--set=data_sizes=[0,4]", "--set=episode_length=60",
-           "--set=gate_drift_after=20", "--set=latency_repeats=2"]
+           "--set=gate_drift_after=20", "--set=latency_repeats=2", "--set=guidance_grid=[0.5,1.0]"]
 
 
 def bench_env(work: Path) -> dict:

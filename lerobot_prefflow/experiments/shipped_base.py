@@ -67,3 +67,12 @@ def install_shipped_base(task: str, dest: Path, root: Path = SHIPPED_ROOT) -> di
             shutil.copy(path, Path(dest) / path.name)
     return {"shipped_base": task, "sha256": actual, "trained_by": recorded.get("command"),
             "sim_version": recorded.get("sim_version")}
+
+
+def describe_shipped_base(task: str, root: Path = SHIPPED_ROOT) -> str:
+    """One line for the console: which base the run reuses and how it was made."""
+    record = provenance(task, root)
+    data, training = record.get("data", {}), record.get("training", {})
+    return (f"base:    reused, not trained: {task}'s pi05_small shipped in the package ({data.get('demos')} demos, "
+            f"{training.get('steps')} steps, preset {record.get('preset')}, sha256 {record['sha256'][:12]}…); "
+            f"provenance in {shipped_base_dir(task, root) / PROVENANCE}")

@@ -86,6 +86,15 @@ def main(argv: list[str] | None = None) -> int:
         eta = f", about {preset.expected_minutes:g} min on 2 CPU cores" if preset.expected_minutes else ""
         console.print(f"prefflow-bench --preset={preset.name}: {', '.join(preset.tasks)}{eta}; stages cached in "
                       f"{workdir}, logs in {workdir / 'bench.log'} and each stage's stage.log")
+    if preset.shipped_base:  # said up front: what this run reuses rather than builds (and a missing one fails now)
+        from ..experiments.shipped_base import describe_shipped_base
+
+        try:
+            described = [describe_shipped_base(task) for task in preset.tasks]
+        except FileNotFoundError as err:
+            parser.error(str(err))
+        for line in described:
+            (console.print if console is not None else print)(line)
     report = run_benchmark(preset, workdir, docs, stage=args.stage, jobs=jobs, force=force, command=command,
                            console=console)
     show = console.print if console is not None else print
