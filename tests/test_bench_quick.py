@@ -132,3 +132,15 @@ def test_unknown_preset_settings_are_refused(capsys):
         prefflow_bench.main(["--preset=quick", "--set=eval_trials=5"])
     assert exc.value.code == 2
     assert "--set 'eval_trials=5'" in capsys.readouterr().err
+
+
+def test_shipping_with_no_build_reads_finished_stages_only(tmp_path):
+    """The ship command beside a running benchmark: it must neither train a base nor touch the run's folders."""
+    from lerobot_prefflow.experiments.ship_base import main
+
+    (tmp_path / "usb" / "base.partial").mkdir(parents=True)  # a base stage still training
+    with pytest.raises(FileNotFoundError, match="--no-build: .*demos holds no finished demos:usb stage"):
+        main(["--preset=main", "--task=usb", f"--workdir={tmp_path}", "--no-build", f"--root={tmp_path / 'out'}"])
+    assert sorted(p.name for p in (tmp_path / "usb").iterdir()) == ["base.partial"] and not (tmp_path / "out").exists()
+    with pytest.raises(ValueError, match="--preset=quick loads a shipped base"):
+        main(["--preset=quick", f"--workdir={tmp_path}", f"--root={tmp_path / 'out'}"])

@@ -25,6 +25,7 @@ from lerobot_prefflow.sim import SIM_VERSION
 from .pipeline import BASE_CONFIG, Benchmark, _last_metrics
 from .presets import PRESETS, Preset
 from .shipped_base import PROVENANCE, SHIPPED_ROOT, fingerprint
+from .stages import STAGE_FILE, stage_key
 
 
 def _git_commit() -> dict:
@@ -38,8 +39,19 @@ def _git_commit() -> dict:
             "git_dirty": bool(git("status", "--porcelain", "--", ".", ":!shipped_bases"))}
 
 
-def ship(preset: Preset, task: str, workdir: Path, root: Path = SHIPPED_ROOT, argv: list[str] | None = None
-         ) -> Path:
+class CachedStagesOnly(Benchmark):
+    """A benchmark that reads finished stages and refuses to build any (nor to touch a run's `.partial` folders)."""
+
+    def _stage(self, name: str, path: Path, inputs: dict, build):
+        marker = Path(path) / STAGE_FILE
+        if not marker.is_file() or json.loads(marker.read_text()).get("key") != stage_key(inputs):
+            raise FileNotFoundError(f"--no-build: {path} holds no finished {name} stage with these inputs; let its "
+                                    "prefflow-bench run finish, or drop --no-build to build it here.")
+        return super()._stage(name, path, inputs, build)
+
+
+def ship(preset: Preset, task: str, workdir: Path, root: Path = SHIPPED_ROOT, argv: list[str] | None = None,
+         build: bool = True) -> Path:
     """Build (or read from its cache) `preset`'s base stage for `task` in `workdir` and copy it into `root`."""
     from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
 
@@ -48,7 +60,7 @@ def ship(preset: Preset, task: str, workdir: Path, root: Path = SHIPPED_ROOT, ar
         raise ValueError(f"--preset={preset_name} loads a shipped base rather than training one: ship the base of a "
                          "preset that trains its own (main or paper).")
     preset = Preset(**{**preset.to_dict(), "tasks": (task,)})
-    bench = Benchmark(preset, workdir)
+    bench = (Benchmark if build else CachedStagesOnly)(preset, workdir)
     demos = bench.demos(task)
     base = bench.base(task, demos)
     model = (base.path / "model").resolve()
@@ -88,10 +100,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--task", default="usb")
     parser.add_argument("--workdir", type=Path, default=Path("outputs/bench/main"),
                         help="that preset's prefflow-bench workdir (its base stage is built there if missing)")
+    parser.add_argument("--no-build", action="store_true",
+                        help="only read the workdir's finished stages (fail rather than train a base)")
     parser.add_argument("--root", type=Path, default=SHIPPED_ROOT, help="where shipped bases go (the package's)")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
-    folder = ship(PRESETS[args.preset], args.task, args.workdir.resolve(), args.root, argv)
+    folder = ship(PRESETS[args.preset], args.task, args.workdir.resolve(), args.root, argv,
+                  build=not args.no_build)
     record = json.loads((folder / PROVENANCE).read_text())
     print(f"shipped {folder} ({sum(record['files'].values()) / 1e6:.1f} MB, sha256 {record['sha256'][:16]}…)")
     return 0
