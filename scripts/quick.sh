@@ -9,7 +9,7 @@ cd "$(dirname "$0")/.."
 venv="$(bash scripts/setup_env.sh | tail -n 1)"
 export HF_HUB_OFFLINE=1 MUJOCO_GL="${MUJOCO_GL:-egl}" LP_NUM_THREADS="${LP_NUM_THREADS:-0}" WANDB_MODE=disabled
 # One torch thread, as docs/quick was measured: beside other jobs on 2 cores, two threads made the takeover episodes
-# about 5x slower (24 episodes in 6 min 10 s, against 50 in 2 min 28 s at one thread; the other jobs differed).
+# about 5x slower (24 episodes in about 6 min, against 50 in 2 min 28 s at one thread; the other jobs differed).
 # `--jobs` workers (several tasks, e.g. --preset=paper) set their own share of the cores.
 export OMP_NUM_THREADS="${OMP_NUM_THREADS:-1}" MKL_NUM_THREADS="${MKL_NUM_THREADS:-1}"
 exec "$venv/bin/prefflow-bench" --preset=quick "$@"
