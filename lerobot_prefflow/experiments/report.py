@@ -39,6 +39,8 @@ def table(rows: list[tuple[str, dict]], tasks: list[str], delta_vs: dict | None 
     lines = [head, "|" + "---|" * (len(tasks) + 2 + (delta_vs is not None))]
     base_mean = mean_rate([delta_vs.get(t) for t in tasks]) if delta_vs is not None else None
     for label, per_task in rows:
+        if not per_task:  # a method this preset does not run
+            continue
         m = mean_rate([per_task.get(t) for t in tasks])
         line = f"| {label} | " + " | ".join(cell(per_task.get(t)) for t in tasks) + f" | {_fmt(m)} |"
         if delta_vs is not None:
@@ -75,30 +77,9 @@ def write_report(results: dict, out_md: Path, out_json: Path, figures_dir: Path,
     md += table([(METHOD_NAMES[m], r.get(m, {})) for m in ("frozen", "interv_bc", "qgf", "prefflow")], tasks,
                 delta_vs=r.get("frozen", {}))
     md += ["", "Chosen λ per task: " + ", ".join(f"{t}: {results['chosen_lambda'].get(t)}" for t in tasks), ""]
-    md += ["## Table II: gradient-objective ablation", "",
-           "Fixed guidance = the full model's λ; adjusted = the best λ ≤ that on validation episodes.", "",
-           "| Training objective | Fixed guidance | Adjusted guidance |", "|---|---|---|"]
-    for key, label in (("prefflow", "Full objective"), ("no_cap", "Without gradient-cap loss"),
-                       ("no_zero", "Without zero-gradient loss"), ("pref_only", "Preference loss only")):
-        fixed = r.get(key if key == "prefflow" else f"{key}@fixed", {})
-        adjusted = r.get(key if key == "prefflow" else f"{key}@adjusted", {})
-        md.append(f"| {label} | {_fmt(mean_rate([fixed.get(t) for t in tasks]))} | "
-                  f"{_fmt(mean_rate([adjusted.get(t) for t in tasks]))} |")
-    adjusted_lambda = results.get("adjusted_lambda") or {}
-    if any(adjusted_lambda.values()):
-        md += ["", "Adjusted λ per task (an adjusted row at the full model's λ reuses the fixed row's trials): "
-               + "; ".join(f"{t}: " + ", ".join(f"{v} {lam}" for v, lam in (adjusted_lambda.get(t) or {}).items())
-                           for t in tasks)]
-    md += ["", "## Table III: architecture ablation", ""]
-    md += table([("Cross-attention + temporal self-attention", r.get("temporal_sa", {})),
-                 ("Per-step cross-attention (ours)", r.get("prefflow", {}))], tasks)
-    md += ["", "## Table IV: score-based selection and negative control", ""]
-    md += table([("Preference reranking (5 samples)", r.get("rerank5", {})), ("PreferenceFlow", r.get("prefflow", {})),
-                 ("Randomized preference labels", r.get("random_labels", {}))], tasks)
-    md += ["", "## Frozen features the scorer reads", ""]
-    md += table([("Prefix hidden states (default)", r.get("prefflow", {})),
-                 ("Prefix input embeddings", r.get("prefix_embeddings", {}))], tasks)
-    md += ["", "## Intervention data quantity", "", f"![success vs takeover episodes]({rel(figures_dir / 'data_size.png')})",
+    md += _skipped_methods([m for m in ("interv_bc", "qgf") if not r.get(m)])
+    md += _ablations(r, tasks, results) + _comparisons(r, tasks)
+    md += ["## Intervention data quantity", "", f"![success vs takeover episodes]({rel(figures_dir / 'data_size.png')})",
            "", "| takeover episodes | " + " | ".join(map(str, results["data_curve"]["sizes"])) + " |",
            "|---|" + "---|" * len(results["data_curve"]["sizes"]),
            "| mean success % | " + " | ".join(_fmt(x) for x in results["data_curve"]["mean_success"]) + " |", ""]
@@ -221,3 +202,48 @@ def _plot_single_step_grad_norms(series: dict[str, dict[str, list[float]]], path
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
+
+
+def _skipped_methods(methods: list[str]) -> list[str]:
+    if not methods:
+        return []
+    return ["Not run by this preset: " + ", ".join(METHOD_NAMES[m] for m in methods) + ".", ""]
+
+
+def _ablations(r: dict, tasks: list[str], results: dict) -> list[str]:
+    """Table II, when the preset ran the objective ablations."""
+    if not any(k.endswith(("@fixed", "@adjusted")) for k in r):
+        return []
+    md = ["## Table II: gradient-objective ablation", "",
+          "Fixed guidance = the full model's λ; adjusted = the best λ ≤ that on validation episodes.", "",
+          "| Training objective | Fixed guidance | Adjusted guidance |", "|---|---|---|"]
+    for key, label in (("prefflow", "Full objective"), ("no_cap", "Without gradient-cap loss"),
+                       ("no_zero", "Without zero-gradient loss"), ("pref_only", "Preference loss only")):
+        fixed = r.get(key if key == "prefflow" else f"{key}@fixed", {})
+        adjusted = r.get(key if key == "prefflow" else f"{key}@adjusted", {})
+        md.append(f"| {label} | {_fmt(mean_rate([fixed.get(t) for t in tasks]))} | "
+                  f"{_fmt(mean_rate([adjusted.get(t) for t in tasks]))} |")
+    adjusted_lambda = results.get("adjusted_lambda") or {}
+    if any(adjusted_lambda.values()):
+        md += ["", "Adjusted λ per task (an adjusted row at the full model's λ reuses the fixed row's trials): "
+               + "; ".join(f"{t}: " + ", ".join(f"{v} {lam}" for v, lam in (adjusted_lambda.get(t) or {}).items())
+                           for t in tasks)]
+    return md + [""]
+
+
+def _comparisons(r: dict, tasks: list[str]) -> list[str]:
+    """Tables III, IV and the feature-source table, each when the preset ran something to compare."""
+    sections = [
+        ("Table III: architecture ablation", [("Cross-attention + temporal self-attention", "temporal_sa"),
+                                              ("Per-step cross-attention (ours)", "prefflow")]),
+        ("Table IV: score-based selection and negative control",
+         [("Preference reranking (5 samples)", "rerank5"), ("PreferenceFlow", "prefflow"),
+          ("Randomized preference labels", "random_labels")]),
+        ("Frozen features the scorer reads", [("Prefix hidden states (default)", "prefflow"),
+                                              ("Prefix input embeddings", "prefix_embeddings")]),
+    ]
+    md = []
+    for title, rows in sections:
+        if sum(bool(r.get(key)) for _, key in rows) > 1:
+            md += [f"## {title}", ""] + table([(label, r.get(key, {})) for label, key in rows], tasks) + [""]
+    return md
