@@ -17,7 +17,7 @@ from lerobot.envs.configs import EnvConfig
 from lerobot.utils.constants import ACTION, OBS_IMAGES, OBS_STATE
 
 import lerobot_prefflow.sim as _sim  # registers the gym ids (gymnasium only)
-from lerobot_prefflow.sim.tasks import ACTION_NAMES, SPLITS, STATE_NAMES, TASKS
+from lerobot_prefflow.sim.tasks import ACTION_NAMES, SPLITS, STATE_NAMES, TASKS, get_split
 
 CAMERAS = ("wrist", "front", "side")
 STATE_DIM = len(STATE_NAMES)
@@ -34,8 +34,10 @@ class PrefFlowInsertionEnvConfig(EnvConfig):
         fps: control rate; fixed by the simulation at 30 Hz.
         episode_length: time limit in control steps (gym ``max_episode_steps``).
         image_size: side of the square camera images (pixels) for the wrist, front and side cameras.
-        split: ``demo`` (narrow nominal distribution the demos come from) or ``deploy`` (shifted front camera,
-            hence a biased port detector, and changed lighting); see lerobot_prefflow/sim/README.md.
+        split: ``demo`` (the nominal distribution the demos come from), ``deploy`` (the same cell with a biased
+            port detector), or sim v4's multi-cell ``demo_cells`` / ``deploy_cells`` (four looks of the bench,
+            each with its own detector bias at deploy); see lerobot_prefflow/sim/README.md.
+        cell: multi-cell splits only: run every episode in this cell (default: each episode draws one).
         obs_type: ``pixels_agent_pos`` (default) or ``agent_pos`` (state only, no rendering).
     """
 
@@ -44,6 +46,7 @@ class PrefFlowInsertionEnvConfig(EnvConfig):
     episode_length: int = _sim.DEFAULT_EPISODE_LENGTH
     image_size: int = 64
     split: str = "demo"
+    cell: str | None = None
     obs_type: str = "pixels_agent_pos"
     features: dict[str, PolicyFeature] = field(default_factory=dict)
     features_map: dict[str, str] = field(
@@ -59,6 +62,8 @@ class PrefFlowInsertionEnvConfig(EnvConfig):
             raise ValueError(f"--env.task={self.task!r} is not a prefflow_insertion task; use one of {', '.join(TASKS)}")
         if self.split not in SPLITS:
             raise ValueError(f"--env.split={self.split!r} is unknown; use one of {', '.join(SPLITS)}")
+        if self.cell is not None:
+            get_split(self.split).get_cell(self.cell)  # raises, naming the valid cells
         if self.fps != 30:
             raise ValueError(f"--env.fps={self.fps}: the simulation runs at 30 Hz; leave --env.fps at 30")
         if self.obs_type not in ("pixels_agent_pos", "agent_pos"):
@@ -87,9 +92,12 @@ class PrefFlowInsertionEnvConfig(EnvConfig):
 
     @property
     def gym_kwargs(self) -> dict:
-        return {
+        kwargs = {
             "split": self.split,
             "image_size": self.image_size,
             "observation_type": self.obs_type,
             "max_episode_steps": self.episode_length,
         }
+        if self.cell is not None:
+            kwargs["cell"] = self.cell
+        return kwargs

@@ -85,10 +85,15 @@ class PrefFlowInsertionEnv(gym.Env):
         cameras: tuple[str, ...] | list[str] = scene.CAMERAS,
         render_mode: str | None = "rgb_array",
         observation_type: str = "pixels_agent_pos",
+        cell: str | None = None,
     ):
         super().__init__()
         self.spec_task = get_task(task)
         self.split_spec = get_split(split)
+        if cell is not None:
+            self.split_spec.get_cell(cell)  # raises, listing the valid cells
+        self.fixed_cell = cell  # None: a multi-cell split draws the cell per episode
+        self.cell: str | None = None  # this episode's cell (multi-cell splits only)
         if isinstance(image_size, int):
             image_size = (image_size, image_size)
         self.image_size = (int(image_size[0]), int(image_size[1]))
@@ -110,6 +115,8 @@ class PrefFlowInsertionEnv(gym.Env):
         self._renderer = None
         self._board_mocap = self.model.body("board").mocapid[0]
         self._ft_site = self.model.site("ft").id
+        self._board_mat = self.model.material("board").id
+        self._fixture_geom = self.model.geom("fixture").id if self.split_spec.cells else None
         self._force_adr = self.model.sensor("wrist_force").adr[0]
         self._ctrl_lo = scene.WORKSPACE_LO.copy()
         self._ctrl_hi = scene.WORKSPACE_HI.copy()
@@ -194,6 +201,7 @@ class PrefFlowInsertionEnv(gym.Env):
             "port_pose": self.port_pose.copy(),
             "port_estimate": self.port_estimate.copy(),
             "target": self.target,  # detector frame, like actions
+            "cell": self.cell,
             "is_success": self._is_success(err),
         }
 
@@ -262,7 +270,8 @@ class PrefFlowInsertionEnv(gym.Env):
         # Drawn after the start pose so that port and start poses are the same for a seed with or without it.
         noise_xy, noise_yaw = sp.port_estimate_noise
         error = rng.normal(size=3) * np.array([noise_xy, noise_xy, noise_yaw])
-        self.port_estimate = self.port_pose + sp.bias_for(self.spec_task.name) + error
+        cell = self._choose_cell(rng, options)
+        self.port_estimate = self.port_pose + sp.bias_for(self.spec_task.name, cell) + error
         if options and "start" in options:  # explicit world start pose (tests, takeovers from chosen states)
             start = np.asarray(options["start"], dtype=float)
         start = np.clip(start, self._ctrl_lo, self._ctrl_hi)
@@ -272,6 +281,23 @@ class PrefFlowInsertionEnv(gym.Env):
         self.elapsed_steps = 0
         mujoco.mj_forward(self.model, self.data)
         return self._obs(), self._info()
+
+    def _choose_cell(self, rng, options: dict | None) -> str | None:
+        """This episode's cell (multi-cell splits): ``options["cell"]``, the env's fixed cell, or one drawn after
+        every other draw (so a seed's poses and detector noise do not depend on the cells); sets its colours."""
+        cells = self.split_spec.cells
+        chosen = (options or {}).get("cell") or self.fixed_cell
+        if not cells:
+            if chosen is not None:
+                self.split_spec.get_cell(chosen)  # raises: this split has no cells
+            return None
+        spec = self.split_spec.get_cell(chosen) if chosen is not None else cells[int(rng.integers(len(cells)))]
+        if chosen is not None:
+            rng.integers(len(cells))  # the same draws whether or not the cell is chosen
+        self.model.mat_rgba[self._board_mat] = spec.board_rgba
+        self.model.geom_rgba[self._fixture_geom] = spec.fixture_rgba
+        self.cell = spec.name
+        return spec.name
 
     def step(self, action):
         action = np.asarray(action, dtype=float).reshape(-1)

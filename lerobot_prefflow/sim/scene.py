@@ -150,6 +150,13 @@ def build_mjcf(spec: TaskSpec, split: SplitSpec, image_size: tuple[int, int] = (
     ftarget = np.add(ftarget, split.front_target_offset)
     spos, starget, sfov = SIDE_CAM
     wpos, wtarget, wfov = WRIST_CAM
+    # Multi-cell splits: a visual-only clamp near the board's corner, recoloured per episode with the board
+    # (env.reset); fixed in the world, so it never moves with the port. Single-cell splits keep their exact MJCF.
+    fixture = ""
+    if split.cells:
+        first = split.cells[0]
+        fixture = (f'<geom name="fixture" type="box" pos="{_f([*first.fixture_xy, 0.004])}" size="0.006 0.004 0.004" '
+                   f'rgba="{_f(first.fixture_rgba)}" contype="0" conaffinity="0"/>')
     lx, ly, lz = split.light_dir
     ld = split.light_diffuse
     br = split.board_rgba
@@ -179,6 +186,7 @@ def build_mjcf(spec: TaskSpec, split: SplitSpec, image_size: tuple[int, int] = (
     <light name="key" directional="true" dir="{lx:.6g} {ly:.6g} {lz:.6g}" diffuse="{ld:.6g} {ld:.6g} {ld:.6g}"
            specular="0.1 0.1 0.1" castshadow="false"/>
     <geom name="table" type="box" pos="0 0 -0.04" size="0.3 0.3 0.01" material="table" contype="0" conaffinity="0"/>
+    {fixture}
     <camera name="front" pos="{_f(fpos)}" xyaxes="{look_at_xyaxes(fpos, ftarget)}" fovy="{ffov}"/>
     <camera name="side" pos="{_f(spos)}" xyaxes="{look_at_xyaxes(spos, starget)}" fovy="{sfov}"/>
     <body name="board" mocap="true" pos="0 0 0">

@@ -12,13 +12,14 @@ error ``th``, every point of the cross-section stays inside the port iff roughly
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 
 import numpy as np
 
 TASKS = ("ethernet", "usb", "sata", "charger")
-SPLITS = ("demo", "deploy")
+SPLITS = ("demo", "deploy", "demo_cells", "deploy_cells")
 # The env's state vector (``agent_pos`` / ``observation.state``) and action, by name, all in the port detector's
 # frame (see :func:`world_to_frame`).
 STATE_NAMES = ("x", "y", "z", "yaw", "vx", "vy", "vz", "fx", "fy", "fz")
@@ -124,6 +125,23 @@ TASK_SPECS: dict[str, TaskSpec] = {
 
 
 @dataclass(frozen=True)
+class CellSpec:
+    """One insertion cell of a multi-cell split: what its cameras show, and how its port detector is biased.
+
+    Cells differ in board colour and in a visual-only fixture on the board's corner (a cable clamp), so the
+    policy's cameras tell them apart; each cell's detector has its own bias (x m, y m, yaw rad; the split's
+    per-task multiple applies on top). Biases in different directions across cells make the needed correction
+    depend on what the cameras see: no single state-independent offset fixes every cell.
+    """
+
+    name: str
+    board_rgba: tuple[float, float, float, float]
+    fixture_rgba: tuple[float, float, float, float]
+    fixture_xy: tuple[float, float]  # world position of the fixture's centre on the board top (m)
+    bias: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+
+@dataclass(frozen=True)
 class SplitSpec:
     """Episode distribution. ``demo`` is the nominal one the demos come from; ``deploy`` is the same cell later.
 
@@ -155,10 +173,30 @@ class SplitSpec:
     # cannot put every task's frozen base in the 55-75 % band; each task's multiple is calibrated separately.
     task_bias_scale: tuple[tuple[str, float], ...] = ()
     extra: dict = field(default_factory=dict)
+    # Multi-cell splits (sim v4): each episode draws one of these cells after its poses and detector noise; the
+    # cell's bias adds to ``port_estimate_bias``. Empty for the single-cell splits ``demo`` and ``deploy``.
+    cells: tuple[CellSpec, ...] = ()
 
-    def bias_for(self, task: str) -> np.ndarray:
-        """The detector bias (x m, y m, yaw rad) of this split for ``task``."""
-        return dict(self.task_bias_scale).get(task, 1.0) * np.asarray(self.port_estimate_bias, dtype=float)
+    def bias_for(self, task: str, cell: str | None = None) -> np.ndarray:
+        """The detector bias (x m, y m, yaw rad) of this split for ``task`` (in ``cell`` for multi-cell splits)."""
+        bias = np.asarray(self.port_estimate_bias, dtype=float)
+        if cell is not None:
+            bias = bias + np.asarray(self.get_cell(cell).bias, dtype=float)
+        return dict(self.task_bias_scale).get(task, 1.0) * bias
+
+    @property
+    def cell_names(self) -> tuple[str, ...]:
+        return tuple(c.name for c in self.cells)
+
+    def get_cell(self, name: str) -> CellSpec:
+        for c in self.cells:
+            if c.name == name:
+                return c
+        if not self.cells:
+            with_cells = [s.name for s in SPLIT_SPECS.values() if s.cells]
+            raise ValueError(f"split {self.name!r} has a single cell, so cell {name!r} cannot be chosen; drop the "
+                             f"cell or use a multi-cell split: {', '.join(with_cells)}")
+        raise ValueError(f"unknown cell {name!r} of split {self.name!r}; choose one of {', '.join(self.cell_names)}")
 
 
 SPLIT_SPECS: dict[str, SplitSpec] = {
@@ -189,6 +227,35 @@ SPLIT_SPECS: dict[str, SplitSpec] = {
 }
 
 
+# Sim v4's cells: four looks of the same bench, told apart by the board's colour and a clamp's colour near the
+# board's corner. At ``deploy_cells`` each cell's detector is biased along its own diagonal, so the four needed
+# corrections cancel on average (a constant offset learned over all takeovers is about zero) and only a correction
+# that reads the cameras closes the gap. The magnitude is calibrated like ``deploy``'s
+# (benchmarks/calibrate_cell_bias.py): USB only so far, the other tasks reuse deploy's multiples (README).
+CELL_BIAS_XY = 0.40e-3
+CELL_BIAS_YAW = math.radians(0.6)
+
+
+def _cells(biased: bool) -> tuple[CellSpec, ...]:
+    # Board tints stay within about 0.06 of the demo board's grey (0.62, 0.64, 0.60), and the clamp sits outside
+    # the wrist camera's view, so a base trained at ``demo`` still sees a familiar bench (measured: README).
+    looks = (  # name, board, clamp, diagonal (sx, sy), yaw sign
+        ("amber", (0.68, 0.63, 0.55, 1.0), (0.95, 0.55, 0.05, 1.0), (1, 1), 1),
+        ("teal", (0.56, 0.66, 0.66, 1.0), (0.05, 0.60, 0.60, 1.0), (-1, 1), -1),
+        ("violet", (0.64, 0.58, 0.67, 1.0), (0.55, 0.15, 0.80, 1.0), (-1, -1), 1),
+        ("olive", (0.60, 0.67, 0.54, 1.0), (0.35, 0.55, 0.05, 1.0), (1, -1), -1),
+    )
+    k = 1.0 if biased else 0.0
+    return tuple(CellSpec(name, board, clamp, (-0.055, 0.05),
+                          (k * sx * CELL_BIAS_XY, k * sy * CELL_BIAS_XY, k * yaw * CELL_BIAS_YAW))
+                 for name, board, clamp, (sx, sy), yaw in looks)
+
+
+SPLIT_SPECS["demo_cells"] = dataclasses.replace(SPLIT_SPECS["demo"], name="demo_cells", cells=_cells(False))
+SPLIT_SPECS["deploy_cells"] = dataclasses.replace(
+    SPLIT_SPECS["deploy"], name="deploy_cells", port_estimate_bias=(0.0, 0.0, 0.0), cells=_cells(True))
+
+
 def get_task(name: str) -> TaskSpec:
     if name not in TASK_SPECS:
         raise ValueError(f"unknown task {name!r}; choose one of {', '.join(TASKS)}")
@@ -196,6 +263,7 @@ def get_task(name: str) -> TaskSpec:
 
 
 def get_split(name: str) -> SplitSpec:
+    """A split by name (``demo``, ``deploy``, or sim v4's multi-cell ``demo_cells`` / ``deploy_cells``)."""
     if name not in SPLIT_SPECS:
         raise ValueError(f"unknown split {name!r}; choose one of {', '.join(SPLITS)}")
     return SPLIT_SPECS[name]
