@@ -340,8 +340,12 @@ def sample_guided_chunk(
     compiled: CompiledGuidance | None = None,
     rtc: RTCInputs = NO_RTC,
     offset: int = 0,
+    scorer_encoded: EncodedObservation | None = None,
 ) -> Tensor:
     """Sample one chunk per observation, (B, H, padded_A), in normalised action coordinates.
+
+    The scorer reads `scorer_encoded`'s conditioning when given (the shuffled-context control), else `encoded`'s;
+    the base always samples from `encoded`.
 
     `rtc` goes to `euler_integrate` as is, so RTC wraps the guided velocity (module docstring); `offset` o places
     the scored window at [o, o + K) (the policy passes `executed_offset(inference_delay)`). A `posthoc` schedule
@@ -352,7 +356,7 @@ def sample_guided_chunk(
         noise = backbone.sample_noise(encoded.batch_size, encoded.tokens.device)
     if stats is not None:
         stats.scored_offset = offset
-    view = ScorerView(scorer, encoded) if guidance.active else None
+    view = ScorerView(scorer, scorer_encoded if scorer_encoded is not None else encoded) if guidance.active else None
     denoise_fn = make_guided_denoise_fn(backbone, encoded, scorer, guidance, num_steps, stats, compiled, view,
                                         offset)
     with torch.no_grad():

@@ -134,10 +134,12 @@ class Benchmark:
         p = self.preset
         inputs = {"task": task, "demos": p.demos, "image_size": p.image_size, "episode_length": p.episode_length,
                   "sim_version": SIM_VERSION}
+        if p.demo_split != "demo":  # the key a `demo` run has always had, so its demos (and bases) stay cached
+            inputs["split"] = p.demo_split
 
         def build(tmp: Path) -> dict:
             summary = record_demos(task, p.demos, tmp / "dataset", repo_id=f"local/demos_{task}",
-                                   image_size=p.image_size, episode_length=p.episode_length, progress=False)
+                                   split=p.demo_split, image_size=p.image_size, episode_length=p.episode_length, progress=False)
             return {k: v for k, v in summary.items() if k in ("episodes", "mean_length", "failed_seeds")}
 
         return self._stage(f"demos:{task}", self._task_dir(task) / "demos", inputs, build)
@@ -187,16 +189,17 @@ class Benchmark:
 
         p = self.preset
         n = n_episodes or p.takeover_episodes
-        inputs = {"base": base.key, "deploy": deploy_fingerprint(task), "episodes": n, "max_takeovers": max_takeovers,
+        inputs = {"base": base.key, "deploy": deploy_fingerprint(task, p.deploy_split), "episodes": n,
+                  "max_takeovers": max_takeovers,
                   "seed_offset": seed_offset, "require_takeover": require_takeover, "drift_after": p.gate_drift_after,
                   "image_size": p.image_size, "episode_length": p.episode_length}
         if max_takeovers != 0:  # the correcting human's behaviour is part of what the episodes record
             inputs["correction_expert"] = asdict(CORRECTION_EXPERT_PARAMS)
 
         def build(tmp: Path) -> dict:
-            env = make_env(task, "deploy", p.image_size, p.episode_length)
+            env = make_env(task, p.deploy_split, p.image_size, p.episode_length)
             try:
-                policy = LeRobotPolicyAdapter(base.path / "model", env_config_for(task, "deploy", p.image_size,
+                policy = LeRobotPolicyAdapter(base.path / "model", env_config_for(task, p.deploy_split, p.image_size,
                                                                                    p.episode_length))
                 gate = GateConfig()
                 if max_takeovers is not None:
@@ -204,6 +207,7 @@ class Benchmark:
                 if p.gate_drift_after is not None:
                     gate.drift_after = p.gate_drift_after
                 summary = record_takeovers(policy, task, n, tmp / "dataset", repo_id=f"local/{name}_{task}",
+                                           split=p.deploy_split,
                                            image_size=p.image_size, episode_length=p.episode_length,
                                            gate_cfg=gate, seed_offset=seed_offset, progress=False, env=env,
                                            require_takeover=require_takeover)
@@ -331,15 +335,16 @@ class Benchmark:
         p = self.preset
         overrides = overrides or {}
         batch_size = max(1, min(p.eval_batch_size, n_episodes))
-        inputs = {"model": model.key, "deploy": deploy_fingerprint(task), "purpose": purpose, "episodes": n_episodes,
+        inputs = {"model": model.key, "deploy": deploy_fingerprint(task, p.deploy_split), "purpose": purpose,
+                  "episodes": n_episodes,
                   "overrides": overrides, "episode_length": p.episode_length, "batch_size": batch_size}
         tag = "_".join(f"{k}{v}" for k, v in sorted(overrides.items())) or "default"
 
         def build(tmp: Path) -> dict:
-            envs = [make_env(task, "deploy", p.image_size, p.episode_length) for _ in range(batch_size)]
+            envs = [make_env(task, p.deploy_split, p.image_size, p.episode_length) for _ in range(batch_size)]
             try:
-                adapter = LeRobotPolicyAdapter(model.path / "model", env_config_for(task, "deploy", p.image_size,
-                                                                                     p.episode_length),
+                adapter = LeRobotPolicyAdapter(model.path / "model", env_config_for(task, p.deploy_split,
+                                                                                     p.image_size, p.episode_length),
                                                overrides=overrides)
                 guided = adapter.policy.record_guidance_stats() if adapter.policy.name == "prefflow" else []
                 start = time.time()
@@ -381,15 +386,19 @@ def mean_grad_norm_per_flow_step(chunks: list) -> list[float] | None:
     return [float(torch.cat([c.grad_norms[i].flatten().float() for c in chunks]).nanmean()) for i in range(steps)]
 
 
-def deploy_fingerprint(task: str) -> str:
+def deploy_fingerprint(task: str, split_name: str = "deploy") -> str:
     """What a deploy-split episode of `task` depends on beyond its seed: the sim version and the split's settings."""
     from lerobot_prefflow.sim.tasks import get_split
 
-    split = get_split("deploy")
+    split = get_split(split_name)
     # Other tasks' bias multiples do not change this task's episodes: resolve this task's into its bias.
     shared = asdict(dataclasses.replace(split, task_bias_scale=()))
-    blob = json.dumps({"sim": SIM_VERSION, "split": shared, "bias": split.bias_for(task).tolist()},
-                      sort_keys=True, default=str)
+    if not shared["cells"]:
+        del shared["cells"]  # single-cell splits keep the key they had before cells existed
+    resolved = {"sim": SIM_VERSION, "split": shared, "bias": split.bias_for(task).tolist()}
+    if split.cells:  # this task's multiple resolved into every cell's bias
+        resolved["cell_bias"] = {c: split.bias_for(task, c).tolist() for c in split.cell_names}
+    blob = json.dumps(resolved, sort_keys=True, default=str)
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 

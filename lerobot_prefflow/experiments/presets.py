@@ -35,6 +35,10 @@ class Preset:
     # Evaluation episodes stepped together, one batched policy call per chunk (sim/evaluation.py): each episode
     # keeps its own noise seed, so outcomes match one-at-a-time evaluation; 2.8x faster at 10 on 2 cores.
     eval_batch_size: int = 10
+    # The sim splits the demos and the deployment (takeovers, evaluations) come from; `deploy_cells`: sim v4's
+    # cells, whose per-cell detector biases no constant offset corrects (lerobot_prefflow/sim/README.md).
+    demo_split: str = "demo"
+    deploy_split: str = "deploy"
     # Minutes a run from nothing took on 2 CPU cores (the console's ETA); None: unknown.
     expected_minutes: float | None = None
     extra: dict = field(default_factory=dict)

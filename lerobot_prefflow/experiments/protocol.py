@@ -119,8 +119,8 @@ def measure_latency(bench: Benchmark, task: str, scorer, lam: float) -> dict:
     from lerobot_prefflow.sim.takeovers import LeRobotPolicyAdapter, env_config_for
 
     p = bench.preset
-    env_cfg = env_config_for(task, "deploy", p.image_size, p.episode_length)
-    env = make_env(task, "deploy", p.image_size, p.episode_length)
+    env_cfg = env_config_for(task, p.deploy_split, p.image_size, p.episode_length)
+    env = make_env(task, p.deploy_split, p.image_size, p.episode_length)
     try:
         obs, _ = env.reset(seed=0)
         task_text = env.unwrapped.task_description
@@ -161,10 +161,10 @@ def record_videos(bench: Benchmark, task: str, base, scorer, lam: float) -> list
         for label, model, overrides in (("frozen", base, {}), ("prefflow", scorer, {"guidance_weight": lam})):
             path = out_dir / f"{task}_seed{seed}_{label}.mp4"
             if not path.exists():
-                env = make_env(task, "deploy", p.image_size, p.episode_length)
+                env = make_env(task, p.deploy_split, p.image_size, p.episode_length)
                 try:
                     adapter = LeRobotPolicyAdapter(model.path / "model",
-                                                   env_config_for(task, "deploy", p.image_size, p.episode_length),
+                                                   env_config_for(task, p.deploy_split, p.image_size, p.episode_length),
                                                    overrides=overrides)
                     frames = []
                     run_takeover_episode(env, adapter, seed, GateConfig(max_takeovers=0),

@@ -81,6 +81,13 @@ class PrefflowConfig(PreTrainedConfig):
     # example, leave a gripper dim to the base, or probe which dims a scorer's guidance helps.
     guided_dims: list[int] | None = None
     rerank_candidates: int = 5
+    # Table IV's controls (lerobot_prefflow/controls.py). Constant correction: `action_offset_scale · action_offset`
+    # (normalised action units, one per real action dim) is added to every action of every chunk, in any mode
+    # (`inference_mode=base`: no scorer at all). Shuffled context: guidance reads another episode's conditioning,
+    # the batch's rows rotated by one (needs ≥ 2 episodes per batch).
+    action_offset: list[float] | None = None
+    action_offset_scale: float = 1.0
+    shuffle_context: bool = False
     num_inference_steps: int | None = None  # None: the base's own
     # torch.compile each flow step's guidance (∇F, finite check, cap, update) into one graph: 1.4-1.9x cheaper on
     # CPU, at a one-off compile on the first chunk (20 s on 2 cores; a few s per further batch size). Needs a C++
@@ -155,6 +162,9 @@ class PrefflowConfig(PreTrainedConfig):
                                              or min(self.guided_dims) < 0):
             raise ValueError(f"prefflow: `guided_dims` must list distinct action dims ≥ 0 (or be null for all), got "
                              f"{self.guided_dims}.")
+        if self.shuffle_context and self.inference_mode != "guided":
+            raise ValueError(f"prefflow: `shuffle_context` shuffles what guidance reads; it needs "
+                             f"`inference_mode=guided`, got {self.inference_mode!r}.")
         schedule = self.guidance_schedule_spec()  # raises on an unknown schedule or bad weights
         if self.num_inference_steps is not None:
             schedule.check(self.num_inference_steps)

@@ -23,6 +23,7 @@ from lerobot.policies.rtc.modeling_rtc import RTCProcessor
 from lerobot.utils.constants import ACTION
 
 from ...backbones.pi05 import PI05Backbone
+from ...controls import ContextShuffle, offset_actions
 from ...base import (
     BASE_WEIGHTS,
     BaseResolutionError,
@@ -143,6 +144,9 @@ class PrefflowPolicy(PrefflowHubMixin, PreTrainedPolicy):
         except ValueError as err:
             raise ValueError(f"prefflow: {err} (the base samples with {self.backbone.num_inference_steps} steps)") \
                 from err
+        if config.action_offset is not None and len(config.action_offset) != action_dim:
+            raise ValueError(f"prefflow: `action_offset` has {len(config.action_offset)} values but the base acts in "
+                             f"{action_dim} dims; give one offset per action dim.")
         if config.guided_dims is not None and max(config.guided_dims) >= action_dim:
             raise ValueError(f"prefflow: `guided_dims` {config.guided_dims} names dims the base does not have: its "
                              f"actions have {action_dim} dims (0 … {action_dim - 1}).")
@@ -162,6 +166,7 @@ class PrefflowPolicy(PrefflowHubMixin, PreTrainedPolicy):
         self._guidance_log: list[GuidanceStats] | None = None
         self._feature_cache = None
         self._offsets_warned: set[int] = set()
+        self._context_shuffle = ContextShuffle()
         self.init_rtc_processor()
         if config.use_feature_cache and dataset_meta is not None:
             self._feature_cache = self._open_feature_cache(resolved, fingerprint, dataset_meta)
@@ -413,13 +418,15 @@ class PrefflowPolicy(PrefflowHubMixin, PreTrainedPolicy):
             self.last_guidance_stats = GuidanceStats()
             chunk = sample_guided_chunk(self.backbone, encoded, self.scorer, self.guidance(), noise=noise,
                                         num_steps=steps, stats=self.last_guidance_stats,
-                                        compiled=self._compiled_guidance(), rtc=rtc, offset=offset)
+                                        compiled=self._compiled_guidance(), rtc=rtc, offset=offset,
+                                        scorer_encoded=self._context_shuffle(encoded) if cfg.shuffle_context
+                                        else None)
             if self._guidance_log is not None:
                 self._guidance_log.append(self.last_guidance_stats)
             if self.last_guidance_stats.non_finite_steps:
                 logger.warning("prefflow: %d flow steps had a non-finite ∇F and were left unguided.",
                                self.last_guidance_stats.non_finite_steps)
-        return chunk[:, :, : self.backbone.action_dim]
+        return offset_actions(chunk[:, :, : self.backbone.action_dim], cfg.action_offset, cfg.action_offset_scale)
 
     def guidance(self) -> Guidance:
         """How `predict_action_chunk` guides, from the config (`guidance_weight`, `guidance_schedule`, …)."""
