@@ -124,8 +124,12 @@ class Benchmark:
                                                 "cached": result.skipped}
         return result
 
-    def _task_dir(self, task: str) -> Path:
-        return self.workdir / task
+    def _task_dir(self, task: str, deployed: bool = True) -> Path:
+        """`workdir/task`, or below it a folder per non-default split the stage depends on (demos, base: the demo
+        split; the rest: both), so a preset on other splits never rebuilds over the default splits' stages."""
+        p = self.preset
+        splits = ((p.demo_split, "demo"), (p.deploy_split, "deploy")) if deployed else ((p.demo_split, "demo"),)
+        return self.workdir.joinpath(task, *(split for split, default in splits if split != default))
 
     # 1. ---------------------------------------------------------------------------------------------------
     def demos(self, task: str) -> StageResult:
@@ -142,7 +146,7 @@ class Benchmark:
                                    split=p.demo_split, image_size=p.image_size, episode_length=p.episode_length, progress=False)
             return {k: v for k, v in summary.items() if k in ("episodes", "mean_length", "failed_seeds")}
 
-        return self._stage(f"demos:{task}", self._task_dir(task) / "demos", inputs, build)
+        return self._stage(f"demos:{task}", self._task_dir(task, deployed=False) / "demos", inputs, build)
 
     # 2. ---------------------------------------------------------------------------------------------------
     def base(self, task: str, demos: StageResult) -> StageResult:
@@ -158,7 +162,7 @@ class Benchmark:
             (tmp / "model").symlink_to(ckpt.relative_to(tmp))
             return {"checkpoint": str(ckpt.relative_to(tmp))}
 
-        return self._stage(f"base:{task}", self._task_dir(task) / "base", inputs, build)
+        return self._stage(f"base:{task}", self._task_dir(task, deployed=False) / "base", inputs, build)
 
     def deployed_base(self, task: str, base: StageResult) -> StageResult:
         """The trained base as every method deploys it: the same weights, sampling with the preset's flow steps.
@@ -172,7 +176,7 @@ class Benchmark:
         def build(tmp: Path) -> dict:
             return {"checkpoint": str(write_deployed_checkpoint(base.path / "model", tmp / "model", p.flow_steps))}
 
-        return self._stage(f"deployed_base:{task}", self._task_dir(task) / "deployed_base", inputs, build)
+        return self._stage(f"deployed_base:{task}", self._task_dir(task, deployed=False) / "deployed_base", inputs, build)
 
     # 3. ---------------------------------------------------------------------------------------------------
     def takeovers(self, task: str, base: StageResult, n_episodes: int | None = None, name: str = "takeovers",

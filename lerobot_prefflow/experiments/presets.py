@@ -39,6 +39,10 @@ class Preset:
     # cells, whose per-cell detector biases no constant offset corrects (lerobot_prefflow/sim/README.md).
     demo_split: str = "demo"
     deploy_split: str = "deploy"
+    # Table IV's constant-correction and shuffled-context controls (experiments/controls.py); the constant's scale
+    # is the best of `constant_scales` on validation seeds.
+    controls: bool = False
+    constant_scales: tuple[float, ...] = (0.5, 1.0, 2.0)
     # Minutes a run from nothing took on 2 CPU cores (the console's ETA); None: unknown.
     expected_minutes: float | None = None
     extra: dict = field(default_factory=dict)
@@ -69,3 +73,10 @@ PRESETS: dict[str, Preset] = {
 PRESETS["main"] = Preset(**{**PRESETS["paper"].to_dict(), "name": "main", "tasks": ("usb",),
                             "ablations": False, "data_sizes": (0, 50),
                             "val_episodes": 10, "expected_minutes": 60})
+# Sim v4 (issue 20): the paper protocol and `main` on the multi-cell deployment, where each cell's detector is biased
+# along its own diagonal, with Table IV's two controls. The demos stay the `demo` split's, so the bases (and demos)
+# are the cached ones of `paper` / `main`; `demo_split="demo_cells"` would train bases that saw every cell's look.
+PRESETS["paper_cells"] = Preset(**{**PRESETS["paper"].to_dict(), "name": "paper_cells",
+                                   "deploy_split": "deploy_cells", "controls": True, "expected_minutes": None})
+PRESETS["main_cells"] = Preset(**{**PRESETS["main"].to_dict(), "name": "main_cells",
+                                  "deploy_split": "deploy_cells", "controls": True, "expected_minutes": None})

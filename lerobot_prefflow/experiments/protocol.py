@@ -9,6 +9,7 @@ import json
 import statistics
 import time
 
+from .controls import run_controls
 from .pipeline import SCORER_VARIANTS, Benchmark, episodes_for_data_size
 
 
@@ -93,6 +94,8 @@ def run_task(bench: Benchmark, task: str, until: str, measure_latency_now: bool 
         report(variant, scorers[variant], {"guidance_weight": lam})
     if p.ablations:
         report("rerank5", scorers["full"], {"inference_mode": "rerank", "rerank_candidates": 5})
+    if p.controls:
+        run_controls(bench, task, scorers["full"], pairs, lam, report, out)
     curve = {}
     for size in p.data_sizes:
         if size == 0:
@@ -159,7 +162,8 @@ def record_videos(bench: Benchmark, task: str, base, scorer, lam: float) -> list
     paths = []
     for seed in episode_seeds("evaluation", p.videos):
         for label, model, overrides in (("frozen", base, {}), ("prefflow", scorer, {"guidance_weight": lam})):
-            path = out_dir / f"{task}_seed{seed}_{label}.mp4"
+            split = "" if p.deploy_split == "deploy" else f"_{p.deploy_split}"  # a video per split
+            path = out_dir / f"{task}{split}_seed{seed}_{label}.mp4"
             if not path.exists():
                 env = make_env(task, p.deploy_split, p.image_size, p.episode_length)
                 try:

@@ -90,7 +90,10 @@ def write_report(results: dict, out_md: Path, out_json: Path, figures_dir: Path,
                  ("Per-step cross-attention (ours)", r.get("prefflow", {}))], tasks)
     md += ["", "## Table IV: score-based selection and negative control", ""]
     md += table([("Preference reranking (5 samples)", r.get("rerank5", {})), ("PreferenceFlow", r.get("prefflow", {})),
-                 ("Randomized preference labels", r.get("random_labels", {}))], tasks)
+                 ("Randomized preference labels", r.get("random_labels", {}))]
+                + [(label, r[key]) for key, label in (("constant", "Constant correction (mean human − robot, no "
+                                                        "scorer)"), ("shuffled_context", "Shuffled context"))
+                   if key in r], tasks)
     md += ["", "## Frozen features the scorer reads", ""]
     md += table([("Prefix hidden states (default)", r.get("prefflow", {})),
                  ("Prefix input embeddings", r.get("prefix_embeddings", {}))], tasks)
