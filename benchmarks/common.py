@@ -109,7 +109,9 @@ def add_sim_policy_args(parser, split: str, episodes: int) -> None:
     """The arguments of the scripts that roll a frozen LeRobot policy out in the simulated insertion env."""
     parser.add_argument("--policy.path", dest="policy_path", required=True)
     parser.add_argument("--task", default="usb")
-    parser.add_argument("--split", default=split, choices=["demo", "deploy"])
+    from lerobot_prefflow.sim.tasks import SPLITS
+
+    parser.add_argument("--split", default=split, choices=SPLITS)
     parser.add_argument("--episodes", type=int, default=episodes, help=f"validation episodes (default: {episodes})")
     parser.add_argument("--episode-length", type=int, default=300)
     parser.add_argument("--flow-steps", type=int, default=None,
