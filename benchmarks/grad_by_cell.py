@@ -24,7 +24,6 @@ from common import add_sim_policy_args, open_sim_policy
 
 def collect(env, adapter, seeds, max_height: float) -> list[dict]:
     import torch
-    from lerobot.envs import preprocess_observation
 
     from lerobot_prefflow.guidance import ScorerView
 
@@ -36,11 +35,7 @@ def collect(env, adapter, seeds, max_height: float) -> list[dict]:
         generator = torch.Generator().manual_seed(seed)
         done = False
         while not done:
-            batch = {"agent_pos": np.asarray(obs["agent_pos"])[None],
-                     "pixels": {c: np.asarray(v)[None] for c, v in obs["pixels"].items()}}
-            observation = preprocess_observation(batch)
-            observation["task"] = [sim.task_description]
-            observation = adapter.preprocessor(adapter.env_preprocessor(observation))
+            observation = adapter._policy_batch([obs], sim.task_description)  # as lerobot-eval preprocesses
             noise = torch.randn(adapter.noise_shape(), generator=generator)
             with torch.inference_mode():
                 chunk = policy.predict_action_chunk(observation, noise=noise)  # (1, H, A), normalised
