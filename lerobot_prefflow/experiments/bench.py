@@ -64,6 +64,7 @@ def aggregate(preset: Preset, per_task: dict[str, dict]) -> dict:
         "chosen_lambda": {t: per_task[t].get("chosen_lambda") for t in tasks},
         "adjusted_lambda": {t: per_task[t].get("adjusted_lambda") for t in tasks},
         "validation_sweeps": {t: per_task[t].get("validation_sweep") for t in tasks},
+        "constant_correction": {t: per_task[t].get("constant_correction") for t in tasks},
         "data_curve": {"sizes": sizes, "mean_success": curve}, "grad_norms": grad,
         "latency": first.get("latency", {}), "latency_task": tasks[0],
         "videos": [v for t in tasks for v in per_task[t].get("videos", [])],

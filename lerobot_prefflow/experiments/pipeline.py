@@ -342,7 +342,7 @@ class Benchmark:
         inputs = {"model": model.key, "deploy": deploy_fingerprint(task, p.deploy_split), "purpose": purpose,
                   "episodes": n_episodes,
                   "overrides": overrides, "episode_length": p.episode_length, "batch_size": batch_size}
-        tag = "_".join(f"{k}{v}" for k, v in sorted(overrides.items())) or "default"
+        tag = "_".join(f"{k}{_tag(v)}" for k, v in sorted(overrides.items())) or "default"
 
         def build(tmp: Path) -> dict:
             envs = [make_env(task, p.deploy_split, p.image_size, p.episode_length) for _ in range(batch_size)]
@@ -364,6 +364,11 @@ class Benchmark:
 
         return self._stage(f"eval:{task}:{label}:{purpose}", self._task_dir(task) / "evals" / f"{label}_{purpose}_{tag}",
                            inputs, build)
+
+
+def _tag(value) -> str:
+    """An override in a folder name: a list (the constant correction's offset) as a short hash, no spaces."""
+    return hashlib.sha256(json.dumps(value).encode()).hexdigest()[:8] if isinstance(value, list) else str(value)
 
 
 def _logged(build):

@@ -94,6 +94,10 @@ def write_report(results: dict, out_md: Path, out_json: Path, figures_dir: Path,
                 + [(label, r[key]) for key, label in (("constant", "Constant correction (mean human − robot, no "
                                                         "scorer)"), ("shuffled_context", "Shuffled context"))
                    if key in r], tasks)
+    constant = {t: c for t, c in (results.get("constant_correction") or {}).items() if c}
+    if constant:
+        md += ["", "Constant correction: the offset (normalised action units) and the scale chosen on validation "
+               "per task: " + "; ".join(f"{t}: {c['offset']} × {c['scale']}" for t, c in constant.items())]
     md += ["", "## Frozen features the scorer reads", ""]
     md += table([("Prefix hidden states (default)", r.get("prefflow", {})),
                  ("Prefix input embeddings", r.get("prefix_embeddings", {}))], tasks)
