@@ -9,6 +9,11 @@ from lerobot_prefflow.sim.env import PrefFlowInsertionEnv
 from lerobot_prefflow.sim.tasks import SPLIT_SPECS, SPLITS, TASKS, get_split
 
 
+def _cell_of(env, seed: int) -> str:
+    env.reset(seed=seed)
+    return env.cell
+
+
 def test_unknown_split_and_cell_names_list_the_valid_ones():
     from lerobot_prefflow.sim.configuration import PrefFlowInsertionEnvConfig
 
@@ -87,10 +92,13 @@ def test_cameras_tell_the_cells_apart_and_the_cell_is_drawn_per_episode():
         for b in names[i + 1:]:
             assert np.abs(means[a] - means[b]).max() > 3.0, (a, b)  # mean colour differs by > 3 of 255 somewhere
     fixed = PrefFlowInsertionEnv(task="usb", split="deploy_cells", cell="olive", observation_type="agent_pos")
-    assert {fixed.reset(seed=s)[0] is not None and fixed.cell for s in range(10)} == {"olive"}
+    assert {_cell_of(fixed, s) for s in range(10)} == {"olive"}
     free = PrefFlowInsertionEnv(task="usb", split="deploy_cells", observation_type="agent_pos")
     counts = {c: 0 for c in free.split_spec.cell_names}
     for s in range(200_000, 200_200):
         free.reset(seed=s)
         counts[free.cell] += 1
-    assert min(counts.values()) >= 30  # 200 episodes, 4 cells: about 50 each
+    assert set(counts.values()) == {50}  # consecutive seeds cycle through the cells
+    assert [_cell_of(free, s) for s in (8, 9, 10, 11)] == list(free.split_spec.cell_names)
+    free.reset()  # no seed: drawn, still one of the cells
+    assert free.cell in free.split_spec.cell_names

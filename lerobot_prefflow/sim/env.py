@@ -270,7 +270,7 @@ class PrefFlowInsertionEnv(gym.Env):
         # Drawn after the start pose so that port and start poses are the same for a seed with or without it.
         noise_xy, noise_yaw = sp.port_estimate_noise
         error = rng.normal(size=3) * np.array([noise_xy, noise_xy, noise_yaw])
-        cell = self._choose_cell(rng, options)
+        cell = self._choose_cell(rng, options, seed)
         self.port_estimate = self.port_pose + sp.bias_for(self.spec_task.name, cell) + error
         if options and "start" in options:  # explicit world start pose (tests, takeovers from chosen states)
             start = np.asarray(options["start"], dtype=float)
@@ -282,18 +282,21 @@ class PrefFlowInsertionEnv(gym.Env):
         mujoco.mj_forward(self.model, self.data)
         return self._obs(), self._info()
 
-    def _choose_cell(self, rng, options: dict | None) -> str | None:
-        """This episode's cell (multi-cell splits): ``options["cell"]``, the env's fixed cell, or one drawn after
-        every other draw (so a seed's poses and detector noise do not depend on the cells); sets its colours."""
+    def _choose_cell(self, rng, options: dict | None, seed: int | None) -> str | None:
+        """This episode's cell (multi-cell splits): ``options["cell"]``, the env's fixed cell, else the seed's,
+        ``seed % cells`` (consecutive seeds cycle through the cells, so any run of seeds is balanced), or a draw
+        after every other one when there is no seed. A seed's poses and detector noise never depend on the cell.
+        Sets the cell's colours."""
         cells = self.split_spec.cells
         chosen = (options or {}).get("cell") or self.fixed_cell
         if not cells:
             if chosen is not None:
                 self.split_spec.get_cell(chosen)  # raises: this split has no cells
             return None
-        spec = self.split_spec.get_cell(chosen) if chosen is not None else cells[int(rng.integers(len(cells)))]
         if chosen is not None:
-            rng.integers(len(cells))  # the same draws whether or not the cell is chosen
+            spec = self.split_spec.get_cell(chosen)
+        else:
+            spec = cells[seed % len(cells) if seed is not None else int(rng.integers(len(cells)))]
         self.model.mat_rgba[self._board_mat] = spec.board_rgba
         self.model.geom_rgba[self._fixture_geom] = spec.fixture_rgba
         self.cell = spec.name
