@@ -232,8 +232,8 @@ SPLIT_SPECS: dict[str, SplitSpec] = {
 # corrections cancel on average (a constant offset learned over all takeovers is about zero) and only a correction
 # that reads the cameras closes the gap. The magnitude is calibrated like ``deploy``'s
 # (benchmarks/calibrate_cell_bias.py): USB only so far, the other tasks reuse deploy's multiples (README).
-CELL_BIAS_XY = 0.40e-3
-CELL_BIAS_YAW = math.radians(0.6)
+CELL_BIAS_XY = 0.34e-3
+CELL_BIAS_YAW = math.radians(0.51)
 
 
 def _cells(biased: bool) -> tuple[CellSpec, ...]:
