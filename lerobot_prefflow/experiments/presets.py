@@ -39,6 +39,14 @@ class Preset:
     # Evaluation episodes stepped together, one batched policy call per chunk (sim/evaluation.py): each episode
     # keeps its own noise seed, so outcomes match one-at-a-time evaluation; 2.8x faster at 10 on 2 cores.
     eval_batch_size: int = 10
+    # The sim splits the demos and the deployment (takeovers, evaluations) come from; `deploy_cells`: sim v4's
+    # cells, whose per-cell detector biases no constant offset corrects (lerobot_prefflow/sim/README.md).
+    demo_split: str = "demo"
+    deploy_split: str = "deploy"
+    # Table IV's constant-correction and shuffled-context controls (experiments/controls.py); the constant's scale
+    # is the best of `constant_scales` on validation seeds.
+    controls: bool = False
+    constant_scales: tuple[float, ...] = (0.5, 1.0, 2.0)
     # Minutes a run from nothing took on 2 CPU cores (the console's ETA); None: unknown.
     expected_minutes: float | None = None
     extra: dict = field(default_factory=dict)
@@ -96,3 +104,12 @@ def with_overrides(preset: Preset, settings: list[str]) -> Preset:
             parsed = value  # a bare word, e.g. a task name
         changes[key] = tuple(parsed) if isinstance(parsed, list) else parsed
     return Preset(**{**preset.to_dict(), **changes})
+
+
+# Sim v4 (issue 20): the paper protocol and `main` on the multi-cell deployment, where each cell's detector is biased
+# along its own diagonal, with Table IV's two controls. The demos stay the `demo` split's, so the bases (and demos)
+# are the cached ones of `paper` / `main`; `demo_split="demo_cells"` would train bases that saw every cell's look.
+PRESETS["paper_cells"] = Preset(**{**PRESETS["paper"].to_dict(), "name": "paper_cells",
+                                   "deploy_split": "deploy_cells", "controls": True, "expected_minutes": None})
+PRESETS["main_cells"] = Preset(**{**PRESETS["main"].to_dict(), "name": "main_cells",
+                                  "deploy_split": "deploy_cells", "controls": True, "expected_minutes": None})

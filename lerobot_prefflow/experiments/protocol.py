@@ -9,6 +9,7 @@ import json
 import statistics
 import time
 
+from .controls import run_controls
 from .pipeline import SCORER_VARIANTS, Benchmark, episodes_for_data_size
 
 
@@ -98,6 +99,8 @@ def run_task(bench: Benchmark, task: str, until: str, measure_latency_now: bool 
         report(variant, scorers[variant], {"guidance_weight": lam})
     if p.ablations:
         report("rerank5", scorers["full"], {"inference_mode": "rerank", "rerank_candidates": 5})
+    if p.controls:
+        run_controls(bench, task, scorers["full"], pairs, lam, report, out)
     curve = {}
     for size in p.data_sizes:
         if size == 0:
@@ -124,8 +127,8 @@ def measure_latency(bench: Benchmark, task: str, scorer, lam: float) -> dict:
     from lerobot_prefflow.sim.takeovers import LeRobotPolicyAdapter, env_config_for
 
     p = bench.preset
-    env_cfg = env_config_for(task, "deploy", p.image_size, p.episode_length)
-    env = make_env(task, "deploy", p.image_size, p.episode_length)
+    env_cfg = env_config_for(task, p.deploy_split, p.image_size, p.episode_length)
+    env = make_env(task, p.deploy_split, p.image_size, p.episode_length)
     try:
         obs, _ = env.reset(seed=0)
         task_text = env.unwrapped.task_description
@@ -164,12 +167,13 @@ def record_videos(bench: Benchmark, task: str, base, scorer, lam: float) -> list
     paths = []
     for seed in episode_seeds("evaluation", p.videos):
         for label, model, overrides in (("frozen", base, {}), ("prefflow", scorer, {"guidance_weight": lam})):
-            path = out_dir / f"{task}_seed{seed}_{label}.mp4"
+            split = "" if p.deploy_split == "deploy" else f"_{p.deploy_split}"  # a video per split
+            path = out_dir / f"{task}{split}_seed{seed}_{label}.mp4"
             if not path.exists():
-                env = make_env(task, "deploy", p.image_size, p.episode_length)
+                env = make_env(task, p.deploy_split, p.image_size, p.episode_length)
                 try:
                     adapter = LeRobotPolicyAdapter(model.path / "model",
-                                                   env_config_for(task, "deploy", p.image_size, p.episode_length),
+                                                   env_config_for(task, p.deploy_split, p.image_size, p.episode_length),
                                                    overrides=overrides)
                     frames = []
                     run_takeover_episode(env, adapter, seed, GateConfig(max_takeovers=0),

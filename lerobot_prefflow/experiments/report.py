@@ -78,7 +78,7 @@ def write_report(results: dict, out_md: Path, out_json: Path, figures_dir: Path,
                 delta_vs=r.get("frozen", {}))
     md += ["", "Chosen λ per task: " + ", ".join(f"{t}: {results['chosen_lambda'].get(t)}" for t in tasks), ""]
     md += _skipped_methods([m for m in ("interv_bc", "qgf") if not r.get(m)])
-    md += _ablations(r, tasks, results) + _comparisons(r, tasks)
+    md += _ablations(r, tasks, results) + _comparisons(r, tasks, results)
     md += ["## Intervention data quantity", "", f"![success vs takeover episodes]({rel(figures_dir / 'data_size.png')})",
            "", "| takeover episodes | " + " | ".join(map(str, results["data_curve"]["sizes"])) + " |",
            "|---|" + "---|" * len(results["data_curve"]["sizes"]),
@@ -231,14 +231,15 @@ def _ablations(r: dict, tasks: list[str], results: dict) -> list[str]:
     return md + [""]
 
 
-def _comparisons(r: dict, tasks: list[str]) -> list[str]:
+def _comparisons(r: dict, tasks: list[str], results: dict) -> list[str]:
     """Tables III, IV and the feature-source table, each when the preset ran something to compare."""
     sections = [
         ("Table III: architecture ablation", [("Cross-attention + temporal self-attention", "temporal_sa"),
                                               ("Per-step cross-attention (ours)", "prefflow")]),
         ("Table IV: score-based selection and negative control",
          [("Preference reranking (5 samples)", "rerank5"), ("PreferenceFlow", "prefflow"),
-          ("Randomized preference labels", "random_labels")]),
+          ("Randomized preference labels", "random_labels"),
+          ("Constant correction (mean human − robot, no scorer)", "constant"), ("Shuffled context", "shuffled_context")]),
         ("Frozen features the scorer reads", [("Prefix hidden states (default)", "prefflow"),
                                               ("Prefix input embeddings", "prefix_embeddings")]),
     ]
@@ -246,4 +247,14 @@ def _comparisons(r: dict, tasks: list[str]) -> list[str]:
     for title, rows in sections:
         if sum(bool(r.get(key)) for _, key in rows) > 1:
             md += [f"## {title}", ""] + table([(label, r.get(key, {})) for label, key in rows], tasks) + [""]
+            if title.startswith("Table IV"):
+                md += _constant_note(results)
     return md
+
+
+def _constant_note(results: dict) -> list[str]:
+    constant = {t: c for t, c in (results.get("constant_correction") or {}).items() if c}
+    if not constant:
+        return []
+    return ["Constant correction: the offset (normalised action units) and the scale chosen on validation per task: "
+            + "; ".join(f"{t}: {c['offset']} × {c['scale']}" for t, c in constant.items()), ""]
