@@ -46,6 +46,12 @@ def main() -> None:
     parser.add_argument("--weights", type=float, nargs="+", default=[0.5, 1.0, 2.0, 4.0],
                         help="guidance weights λ (the frozen base, λ = 0, is always the first row)")
     parser.add_argument("--batch-size", type=int, default=10, help="episodes stepped together")
+    parser.add_argument("--evaluate", type=int, default=0, metavar="N",
+                        help="then run the frozen base, the paper's constant schedule at its best validation λ and "
+                             "the chosen variant once on N evaluation seeds (paired: the same seeds and noise)")
+    parser.add_argument("--validation-from", default=None, metavar="JSON",
+                        help="take the validation rows from an earlier run's --json (same policy and grid) instead "
+                             "of rolling them out again")
     parser.add_argument("--json", default=None, help="also write the table here")
     parser.add_argument("--plot", default=None, help="write a PNG: success against λ, a line per variant")
     args = parser.parse_args()
@@ -65,8 +71,8 @@ def main() -> None:
 
     envs = [make_env(args.task, args.split, 64, args.episode_length) for _ in range(args.batch_size)]
     seeds = episode_seeds("validation", args.episodes)
-    rows = []
-    for variant, weight, overrides in tqdm(grid, desc="variants × λ"):
+    rows = _earlier_rows(args.validation_from, grid, len(seeds)) if args.validation_from else []
+    for variant, weight, overrides in tqdm(grid if not rows else [], desc="variants × λ"):
         policy = sim_policy(args, guidance_weight=weight, **overrides)
         if policy.policy.name != "prefflow":
             parser.error(f"--policy.path must be a prefflow checkpoint (got type {policy.policy.name!r})")
@@ -75,6 +81,20 @@ def main() -> None:
         lo, hi = wilson_interval(wins, len(seeds))
         rows.append({"variant": variant, "guidance_weight": weight, "overrides": overrides, "successes": wins,
                      "episodes": len(seeds), "wilson95": [lo, hi], "per_seed": result["successes"]})
+    best = max(rows[1:], key=lambda r: (r["successes"], -r["guidance_weight"]))
+    paper = max((r for r in rows if r["variant"] == "constant"), default=None,
+                key=lambda r: (r["successes"], -r["guidance_weight"]))
+    evaluated = []
+    if args.evaluate:
+        picks = [rows[0]] + ([paper] if paper is not None and paper is not best else []) + [best]
+        eval_seeds = episode_seeds("evaluation", args.evaluate)
+        for r in tqdm(picks, desc="evaluation seeds"):
+            result = evaluate_batched(sim_policy(args, guidance_weight=r["guidance_weight"], **r["overrides"]),
+                                      args.task, eval_seeds, envs)
+            wins = int(sum(result["successes"]))
+            evaluated.append({**{k: r[k] for k in ("variant", "guidance_weight", "overrides")}, "successes": wins,
+                              "episodes": len(eval_seeds), "wilson95": list(wilson_interval(wins, len(eval_seeds))),
+                              "per_seed": result["successes"]})
     for env in envs:
         env.close()
 
@@ -83,13 +103,25 @@ def main() -> None:
     for r in rows:
         print(f"| {r['variant']} | {r['guidance_weight']:g} | {r['successes']}/{r['episodes']} | "
               f"[{100 * r['wilson95'][0]:.0f}, {100 * r['wilson95'][1]:.0f}] % |")
-    best = max(rows[1:], key=lambda r: (r["successes"], -r["guidance_weight"]))
     print(f"chosen on validation: {best['variant']} λ={best['guidance_weight']:g} "
           f"({best['successes']}/{best['episodes']}; base {rows[0]['successes']}/{rows[0]['episodes']})")
+    for r in evaluated:
+        print(f"evaluation seeds: {r['variant']} λ={r['guidance_weight']:g}: {r['successes']}/{r['episodes']} "
+              f"[{100 * r['wilson95'][0]:.0f}, {100 * r['wilson95'][1]:.0f}] %")
     if args.json:
-        write_json(args.json, args, rows)
+        write_json(args.json, args, {"validation": rows, "evaluation": evaluated})
     if args.plot:
         plot(rows, args)
+
+
+def _earlier_rows(path: str, grid: list, episodes: int) -> list[dict]:
+    import json
+
+    data = json.load(open(path))["rows"]
+    rows = data["validation"] if isinstance(data, dict) else data
+    if [(r["variant"], r["guidance_weight"], r["episodes"]) for r in rows] != [(v, w, episodes) for v, w, _ in grid]:
+        raise SystemExit(f"--validation-from {path}: its rows are another grid or episode count than this call's")
+    return rows
 
 
 def plot(rows: list[dict], args) -> None:
