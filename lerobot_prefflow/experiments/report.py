@@ -29,6 +29,10 @@ def mean_rate(results: list[dict | None]) -> float | None:
     return 100 * sum(rates) / len(rates) if len(rates) == len(results) and rates else None
 
 
+def _count(x: int | None) -> str:
+    return "—" if x is None else str(x)
+
+
 def _fmt(x: float | None, signed: bool = False) -> str:
     return "—" if x is None else (f"{x:+.1f}" if signed else f"{x:.1f}")
 
@@ -102,7 +106,7 @@ def write_report(results: dict, out_md: Path, out_json: Path, figures_dir: Path,
         d = results["data"].get(t, {})
         md.append(f"| {t} | {d.get('demos')} | {d.get('takeover_episodes')} | {_fmt(d.get('takeover_seconds'))} | "
                   f"{d.get('pairs')} | {d.get('anchors')} | {_fmt(d.get('base_success_with_takeovers'))} | "
-                  f"{d.get('qgf_failed_rollouts')} / {d.get('qgf_rollouts')} |")
+                  f"{_count(d.get('qgf_failed_rollouts'))} / {_count(d.get('qgf_rollouts'))} |")
     compute = results.get("compute")
     if compute:
         md += ["", "## Compute", "",
