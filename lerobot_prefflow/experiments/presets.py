@@ -63,7 +63,7 @@ PRESETS: dict[str, Preset] = {
         name="quick", tasks=("usb",), demos=50, base_steps=1500, base_batch=32, takeover_episodes=50,
         failed_rollouts=0, scorer_steps=600, scorer_batch=32, bc_steps=0, val_episodes=10, eval_episodes=50,
         guidance_grid=(0.25, 0.5, 1.0, 2.0, 4.0), data_sizes=(0, 50), latency_repeats=10, ablations=False,
-        baselines=False, shipped_base=True, expected_minutes=9,  # docs/quick: 8.9 min from nothing
+        baselines=False, shipped_base=True, expected_minutes=6,  # docs/quick: 5.7 min from a fresh clone, idle (8.9 beside other jobs)
     ),
     # The paper's protocol (50 demos, 50 takeover episodes, 50 trials per task and method). On 2 CPU cores, with
     # two tasks built at a time, seed 2 ran from nothing in 105 min (docs/results.md §0d), before QGF's rollouts
