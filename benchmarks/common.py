@@ -175,3 +175,18 @@ def write_json(path: str, args, rows: list) -> None:
 
     with open(path, "w") as f:
         json.dump({"args": vars(args), "rows": rows}, f, indent=2)
+
+
+def success_row(successes, **fields) -> dict:
+    """A table row of per-episode successes: the count, the episodes, the 95 % Wilson interval and `fields`."""
+    from lerobot_prefflow.experiments.stats import wilson_interval
+
+    wins, n = int(sum(successes)), len(successes)
+    return {**fields, "successes": wins, "episodes": n, "wilson95": list(wilson_interval(wins, n)),
+            "per_seed": [bool(s) for s in successes]}
+
+
+def success_cell(row: dict) -> str:
+    """`k/n | [lo, hi] %`: a success row's two markdown cells."""
+    lo, hi = row["wilson95"]
+    return f"{row['successes']}/{row['episodes']} | [{100 * lo:.0f}, {100 * hi:.0f}] %"

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import argparse
 
-from common import add_sim_policy_args, sim_policy, write_json
+from common import add_sim_policy_args, sim_policy, success_cell, success_row, write_json
 
 
 def main() -> None:
@@ -26,7 +26,6 @@ def main() -> None:
 
     from tqdm import tqdm
 
-    from lerobot_prefflow.experiments.stats import wilson_interval
     from lerobot_prefflow.sim.evaluation import evaluate_batched
     from lerobot_prefflow.sim.recording import make_env
     from lerobot_prefflow.sim.seeds import episode_seeds
@@ -36,15 +35,13 @@ def main() -> None:
     rows = []
     for steps, weight in tqdm([(s, w) for s in args.steps for w in [0.0, *args.weights]], desc="T × λ"):
         policy = sim_policy(args, num_inference_steps=steps, guidance_weight=weight, guidance_schedule="constant")
-        wins = int(sum(evaluate_batched(policy, args.task, seeds, envs)["successes"]))
-        rows.append({"flow_steps": steps, "guidance_weight": weight, "successes": wins, "episodes": len(seeds),
-                     "wilson95": list(wilson_interval(wins, len(seeds)))})
+        rows.append(success_row(evaluate_batched(policy, args.task, seeds, envs)["successes"], flow_steps=steps,
+                                guidance_weight=weight))
     for env in envs:
         env.close()
     print(f"| flow steps T | λ | success ({args.task}, {args.split}, validation) | 95 % Wilson |\n|---|---|---|---|")
     for r in rows:
-        print(f"| {r['flow_steps']} | {r['guidance_weight']:g} | {r['successes']}/{r['episodes']} | "
-              f"[{100 * r['wilson95'][0]:.0f}, {100 * r['wilson95'][1]:.0f}] % |")
+        print(f"| {r['flow_steps']} | {r['guidance_weight']:g} | {success_cell(r)} |")
     if args.json:
         write_json(args.json, args, rows)
     if args.plot:

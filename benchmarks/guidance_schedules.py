@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import argparse
 
-from common import add_sim_policy_args, sim_policy, write_json
+from common import add_sim_policy_args, sim_policy, success_cell, success_row, write_json
 
 
 def variant_overrides(variant: str) -> dict:
@@ -64,7 +64,6 @@ def main() -> None:
 
     from tqdm import tqdm
 
-    from lerobot_prefflow.experiments.stats import wilson_interval
     from lerobot_prefflow.sim.evaluation import evaluate_batched
     from lerobot_prefflow.sim.recording import make_env
     from lerobot_prefflow.sim.seeds import episode_seeds
@@ -76,11 +75,8 @@ def main() -> None:
         policy = sim_policy(args, guidance_weight=weight, **overrides)
         if policy.policy.name != "prefflow":
             parser.error(f"--policy.path must be a prefflow checkpoint (got type {policy.policy.name!r})")
-        result = evaluate_batched(policy, args.task, seeds, envs)
-        wins = int(sum(result["successes"]))
-        lo, hi = wilson_interval(wins, len(seeds))
-        rows.append({"variant": variant, "guidance_weight": weight, "overrides": overrides, "successes": wins,
-                     "episodes": len(seeds), "wilson95": [lo, hi], "per_seed": result["successes"]})
+        rows.append(success_row(evaluate_batched(policy, args.task, seeds, envs)["successes"], variant=variant,
+                                guidance_weight=weight, overrides=overrides))
     best = max(rows[1:], key=lambda r: (r["successes"], -r["guidance_weight"]))
     paper = max((r for r in rows if r["variant"] == "constant"), default=None,
                 key=lambda r: (r["successes"], -r["guidance_weight"]))
@@ -91,23 +87,19 @@ def main() -> None:
         for r in tqdm(picks, desc="evaluation seeds"):
             result = evaluate_batched(sim_policy(args, guidance_weight=r["guidance_weight"], **r["overrides"]),
                                       args.task, eval_seeds, envs)
-            wins = int(sum(result["successes"]))
-            evaluated.append({**{k: r[k] for k in ("variant", "guidance_weight", "overrides")}, "successes": wins,
-                              "episodes": len(eval_seeds), "wilson95": list(wilson_interval(wins, len(eval_seeds))),
-                              "per_seed": result["successes"]})
+            evaluated.append(success_row(result["successes"],
+                                         **{k: r[k] for k in ("variant", "guidance_weight", "overrides")}))
     for env in envs:
         env.close()
 
     print(f"| variant | λ | success ({args.task}, {args.split}, validation, {args.flow_steps} flow steps) "
           "| 95 % Wilson |\n|---|---|---|---|")
     for r in rows:
-        print(f"| {r['variant']} | {r['guidance_weight']:g} | {r['successes']}/{r['episodes']} | "
-              f"[{100 * r['wilson95'][0]:.0f}, {100 * r['wilson95'][1]:.0f}] % |")
+        print(f"| {r['variant']} | {r['guidance_weight']:g} | {success_cell(r)} |")
     print(f"chosen on validation: {best['variant']} λ={best['guidance_weight']:g} "
           f"({best['successes']}/{best['episodes']}; base {rows[0]['successes']}/{rows[0]['episodes']})")
     for r in evaluated:
-        print(f"evaluation seeds: {r['variant']} λ={r['guidance_weight']:g}: {r['successes']}/{r['episodes']} "
-              f"[{100 * r['wilson95'][0]:.0f}, {100 * r['wilson95'][1]:.0f}] %")
+        print(f"evaluation seeds: {r['variant']} λ={r['guidance_weight']:g}: {success_cell(r).replace(' |', '')}")
     if args.json:
         write_json(args.json, args, {"validation": rows, "evaluation": evaluated})
     if args.plot:
