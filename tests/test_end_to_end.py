@@ -29,7 +29,7 @@ def run(cmd: list[str], cwd: Path, timeout: int = 600) -> subprocess.CompletedPr
     return proc
 
 
-TRAIN_FLAGS = ["--policy.device=cpu", "--policy.push_to_hub=false", "--wandb.enable=false", "--num_workers=0",
+TRAIN_FLAGS = ["--policy.device=cpu", "--policy.push_to_hub=false", "--trackio.enable=false", "--num_workers=0",
                "--log_freq=1"]
 
 

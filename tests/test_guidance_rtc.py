@@ -7,7 +7,7 @@ import torch
 from lerobot.policies.common.flow_matching import euler_integrate
 from lerobot.policies.rtc.configuration_rtc import RTCConfig
 from lerobot.policies.rtc.modeling_rtc import RTCProcessor
-from lerobot.rollout.inference.rtc import supports_rtc_inference
+from lerobot.inference.rtc import supports_rtc_inference
 
 from lerobot_prefflow.backbones.protocol import NOISE_AT_1, EncodedObservation
 from lerobot_prefflow.base import load_frozen_base, resolve_base

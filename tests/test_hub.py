@@ -120,7 +120,7 @@ def trained(tmp_path_factory, base_dir, pairs_dir):
         monkeypatch.setattr(sys, "argv", [
             "lerobot-train", "--policy.type=prefflow", f"--policy.base_path={base_dir}",
             f"--dataset.repo_id={PAIRS_REPO}", f"--dataset.root={pairs_dir}", "--policy.device=cpu",
-            "--policy.push_to_hub=true", "--policy.repo_id=alice/scorer", "--wandb.enable=false",
+            "--policy.push_to_hub=true", "--policy.repo_id=alice/scorer", "--trackio.enable=false",
             "--num_workers=0", f"--output_dir={out}", "--steps=4", "--save_freq=4", "--batch_size=8",
         ])
         from lerobot.scripts.lerobot_train import main as train_main

@@ -308,7 +308,7 @@ def base(demos, tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("base") / "train"
     run([str(BIN / "lerobot-train"), "--policy.type=pi05_small", "--dataset.repo_id=local/demos_usb",
          f"--dataset.root={demos['root']}", f"--output_dir={out}", "--steps=2", "--save_freq=2",
-         "--batch_size=4", "--policy.device=cpu", "--policy.push_to_hub=false", "--wandb.enable=false",
+         "--batch_size=4", "--policy.device=cpu", "--policy.push_to_hub=false", "--trackio.enable=false",
          "--num_workers=0", "--log_freq=1", "--policy.chunk_size=20", "--policy.n_action_steps=10",
          f"--policy.image_resolution=[{IMG},{IMG}]", "--policy.num_inference_steps=3"], cwd=out.parent)
     return out / "checkpoints" / "last" / "pretrained_model"
@@ -460,7 +460,7 @@ def scorer(pairs, base, tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("scorer") / "train"
     run([str(BIN / "lerobot-train"), "--policy.type=prefflow", f"--policy.base_path={base}",
          "--dataset.repo_id=local/pairs_usb", f"--dataset.root={pairs['root']}", f"--policy.scored_steps={K}",
-         f"--policy.scored_offset={D}", "--policy.device=cpu", "--policy.push_to_hub=false", "--wandb.enable=false",
+         f"--policy.scored_offset={D}", "--policy.device=cpu", "--policy.push_to_hub=false", "--trackio.enable=false",
          "--num_workers=0", "--steps=2", "--save_freq=2", "--batch_size=4", "--log_freq=1", f"--output_dir={out}"],
         cwd=out.parent)
     return out / "checkpoints" / "last" / "pretrained_model"

@@ -242,7 +242,7 @@ def test_lerobot_train_trains_on_the_output(data, first, tmp_path):
     out_dir = tmp_path / "train"
     cmd = [str(BIN / "lerobot-train"), "--policy.type=prefflow", f"--policy.base_path={data / 'base'}",
            "--dataset.repo_id=local/pairs_test", f"--dataset.root={first[0]}", "--policy.device=cpu",
-           "--policy.push_to_hub=false", "--wandb.enable=false", "--num_workers=0", "--steps=3", "--batch_size=8",
+           "--policy.push_to_hub=false", "--trackio.enable=false", "--num_workers=0", "--steps=3", "--batch_size=8",
            f"--output_dir={out_dir}", "--save_freq=3"]
     proc = subprocess.run(cmd, env=env(), capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr[-3000:]

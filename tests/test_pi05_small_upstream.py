@@ -1,8 +1,13 @@
-"""`pi05_small` writes its own bodies for three LeRobot constructors (the widths are hard-coded upstream): these
-tests fail as soon as upstream's constructors build something ours do not, so an upgrade cannot drift silently.
+"""`pi05_small` runs LeRobot's own constructors: `PI05Policy` builds its model through the `model_class` hook, and
+`SmallPI05Pytorch` runs `PI05Pytorch.__init__` on the meta device, then rebuilds only what upstream's hard-coded
+sizes built. These tests guard that arrangement, so an upstream change of a constructor fails here, by name:
 
-When one fails after a LeRobot upgrade, compare the upstream constructor named in the message with ours in
-`lerobot_prefflow/policies/pi05_small/modeling_pi05_small.py` and carry the change over.
+- a new width-dependent module upstream is still on the meta device after construction (named in the error);
+- ours has the same attributes, submodules, buffers and parameter names as upstream at full size;
+- `PI05SmallPolicy` keeps no constructor of its own.
+
+When one fails after a LeRobot upgrade, read the upstream constructor named in the message and resize what it
+added in `lerobot_prefflow/policies/pi05_small/modeling_pi05_small.py`.
 """
 
 from __future__ import annotations
@@ -14,23 +19,22 @@ import textwrap
 
 import pytest
 import torch
+from torch import nn
 
 from lerobot.configs import FeatureType, PolicyFeature
 from lerobot.policies.pi05.configuration_pi05 import PI05Config
-from lerobot.policies.pi05.modeling_pi05 import PaliGemmaWithExpertModel, PI05Policy, PI05Pytorch
+from lerobot.policies.pi05.modeling_pi05 import PI05Policy, PI05Pytorch
 
 from lerobot_prefflow.policies.pi05_small.configuration_pi05_small import PI05SmallConfig
 from lerobot_prefflow.policies.pi05_small.modeling_pi05_small import (
     PI05SmallPolicy,
-    SmallPaliGemmaWithExpertModel,
     SmallPI05Pytorch,
+    build_small_linears,
 )
 
 FEATURES = {"observation.images.wrist": PolicyFeature(FeatureType.VISUAL, (3, 64, 64)),
             "observation.state": PolicyFeature(FeatureType.STATE, (10,))}
 ACTIONS = {"action": PolicyFeature(FeatureType.ACTION, (4,))}
-PAIRS = [(PaliGemmaWithExpertModel, SmallPaliGemmaWithExpertModel), (PI05Pytorch, SmallPI05Pytorch),
-         (PI05Policy, PI05SmallPolicy)]
 
 
 def constructor_effects(cls) -> tuple[set[str], set[str]]:
@@ -49,9 +53,40 @@ def constructor_effects(cls) -> tuple[set[str], set[str]]:
     return assigned, called
 
 
-@pytest.mark.parametrize(("upstream", "ours"), PAIRS, ids=lambda c: c.__name__)
-def test_our_constructor_sets_and_calls_what_upstream_does(upstream, ours):
-    assert_constructor_mirrors(upstream, ours)
+def test_policy_uses_upstreams_constructor_through_model_class():
+    assert "__init__" not in vars(PI05SmallPolicy)
+    assert PI05SmallPolicy.model_class is SmallPI05Pytorch and issubclass(SmallPI05Pytorch, PI05Pytorch)
+    assert issubclass(PI05SmallPolicy, PI05Policy)
+
+
+def test_small_model_is_built_off_the_meta_device_with_upstreams_flags():
+    config = PI05SmallConfig(device="cpu", input_features=FEATURES, output_features=ACTIONS)
+    model = PI05SmallPolicy(config).model
+    assert not any(t.is_meta for t in [*model.parameters(), *model.buffers()])
+    towers = model.paligemma_with_expert
+    # set by upstream's constructors, never by ours
+    assert towers.precision == torch.float32 and towers.fp32_joint_attention == PI05Pytorch.fp32_joint_attention
+    assert towers.paligemma.config.text_config.hidden_size == config.vlm_width
+    assert towers.gemma_expert.config.hidden_size == config.expert_width
+    assert model.action_in_proj.weight.shape == (config.expert_width, config.max_action_dim)
+    assert sum(p.numel() for p in model.parameters()) < 2_000_000
+
+
+def test_a_new_upstream_module_left_on_meta_is_named():
+    class Upstream(nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.known = nn.Linear(2048, 4)
+            self.added_upstream = nn.Linear(2048, 4)
+
+    class Ours(Upstream):
+        pass
+
+    with torch.device("meta"):
+        model = Ours()
+    with pytest.raises(RuntimeError, match=r"Upstream.__init__ now builds \['added_upstream'\].*Ours"):
+        build_small_linears(model, {"known": (8, 4)})
+    assert not model.known.weight.is_meta
 
 
 def assert_constructor_mirrors(upstream, ours) -> None:

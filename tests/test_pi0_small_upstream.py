@@ -1,28 +1,29 @@
-"""`pi0_small` writes its own bodies for pi0's constructors (pi0's widths are fixed variants upstream): these tests
-fail as soon as upstream builds something ours does not, as `test_pi05_small_upstream.py` does for pi05_small.
-(`smolvla_small` needs no such guard: it runs LeRobot's SmolVLA constructors unchanged.)"""
+"""`pi0_small` builds its model as `pi05_small` does (upstream's `PI0Pytorch.__init__` on the meta device, then the
+sizes changed); `PI0Policy` has no `model_class` hook, so `PI0SmallPolicy` keeps a constructor of its own, and
+that one is guarded against upstream's. (`smolvla_small` needs no guard: it runs SmolVLA's constructors unchanged.)
+"""
 
 from __future__ import annotations
 
-import pytest
 import torch
 
 from lerobot.policies.pi0.configuration_pi0 import PI0Config
-from lerobot.policies.pi0.modeling_pi0 import PaliGemmaWithExpertModel, PI0Policy, PI0Pytorch
+from lerobot.policies.pi0.modeling_pi0 import PI0Policy, PI0Pytorch
 
 from lerobot_prefflow.policies.pi0_small.configuration_pi0_small import PI0SmallConfig
 from lerobot_prefflow.policies.pi0_small.modeling_pi0_small import PI0SmallPolicy, SmallPI0Pytorch
-from lerobot_prefflow.policies.pi05_small.modeling_pi05_small import SmallPaliGemmaWithExpertModel
 
 from .test_pi05_small_upstream import ACTIONS, FEATURES, assert_constructor_mirrors, assert_same_structure
 
-PAIRS = [(PaliGemmaWithExpertModel, SmallPaliGemmaWithExpertModel), (PI0Pytorch, SmallPI0Pytorch),
-         (PI0Policy, PI0SmallPolicy)]
+def test_our_policy_constructor_sets_and_calls_what_upstream_does():
+    assert_constructor_mirrors(PI0Policy, PI0SmallPolicy)
 
 
-@pytest.mark.parametrize(("upstream", "ours"), PAIRS, ids=lambda c: c.__name__)
-def test_our_constructor_sets_and_calls_what_upstream_does(upstream, ours):
-    assert_constructor_mirrors(upstream, ours)
+def test_model_runs_upstreams_constructor():
+    assert "__init__" in vars(SmallPI0Pytorch) and issubclass(SmallPI0Pytorch, PI0Pytorch)
+    model = PI0SmallPolicy(PI0SmallConfig(device="cpu", input_features=FEATURES, output_features=ACTIONS)).model
+    assert not any(t.is_meta for t in [*model.parameters(), *model.buffers()])
+    assert model.paligemma_with_expert.precision == torch.float32
 
 
 def test_our_modules_have_upstreams_structure():

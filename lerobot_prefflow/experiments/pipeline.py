@@ -84,7 +84,7 @@ def lerobot_train(out: Path, dataset_root: Path, steps: int, batch: int, policy_
     cmd = [str(BIN / "lerobot-train"), *policy_args, f"--dataset.repo_id=local/{dataset_root.name}",
            f"--dataset.root={dataset_root}", f"--output_dir={out / 'train'}", f"--steps={steps}",
            f"--save_freq={steps}", f"--batch_size={batch}", f"--seed={seed}", "--policy.device=cpu",
-           "--policy.push_to_hub=false", "--wandb.enable=false", "--num_workers=0", f"--log_freq={max(1, steps // 20)}"]
+           "--policy.push_to_hub=false", "--trackio.enable=false", "--num_workers=0", f"--log_freq={max(1, steps // 20)}"]
     _run(cmd, out / f"{log_name}.log",
          {"OMP_NUM_THREADS": str(threads), "MKL_NUM_THREADS": str(threads)} if threads else None)
     return out / "train" / "checkpoints" / "last" / "pretrained_model"

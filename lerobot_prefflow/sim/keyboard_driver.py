@@ -60,16 +60,17 @@ else:  # run as a file (`python lerobot_prefflow/sim/keyboard_driver.py -- ...`)
     # module next to it, not the package, whose __init__ imports LeRobot's policy configs (~20 s of start-up)
     from link import HUMAN_FILE, KEYBOARD_FILE, JsonlTail, JsonlWriter  # type: ignore[no-redef]
 
-# What LeRobot 0.6.1 prints (file:line in src/lerobot/).
-LISTENER_READY = "Using terminal keyboard input"  # utils/keyboard_input.py:385
-NO_LISTENER = "Keyboard controls unavailable"  # utils/keyboard_input.py:388
-RECORDING = re.compile(r"Recording episode (\d+)")  # scripts/lerobot_record.py (log_say before record_loop)
+# What LeRobot 0.7.1 prints (file:line in src/lerobot/; re-read from 0.7.1's source, unchanged since 0.6.1 but for
+# line numbers; lerobot-rollout's episodic strategy prints the same reset/re-record/stop lines as lerobot-record).
+LISTENER_READY = "Using terminal keyboard input"  # utils/keyboard_input.py:388
+NO_LISTENER = "Keyboard controls unavailable"  # utils/keyboard_input.py:392
+RECORDING = re.compile(r"Recording episode (\d+)")  # scripts/lerobot_record.py:490 (log_say before record_loop)
 RESET_PHASE = "Reset the environment"  # scripts/lerobot_record.py (log_say before the reset loop)
 RERECORD = "Re-record episode"
 STOP_RECORDING = "Stop recording"  # scripts/lerobot_record.py (finally)
-DAGGER_STARTED = re.compile(r"DAgger (continuous|corrections-only) recording started")  # rollout/strategies/dagger.py
-TRANSITION = re.compile(r"Phase transition: (\w+) -> (\w+)")  # rollout/strategies/dagger.py (_apply_transition)
-CORRECTION_SAVED = re.compile(r"Correction (\d+)/(\d+) saved")  # rollout/strategies/dagger.py
+DAGGER_STARTED = re.compile(r"DAgger (continuous|corrections-only) recording started")  # rollout/strategies/dagger.py:382, 572
+TRANSITION = re.compile(r"Phase transition: (\w+) -> (\w+)")  # rollout/strategies/dagger.py:750 (_apply_transition)
+CORRECTION_SAVED = re.compile(r"Correction (\d+)/(\d+) saved")  # rollout/strategies/dagger.py:621
 
 KEY_BYTES = {"space": b" ", "tab": b"\t", "enter": b"\r", "esc": b"\x1b", "right": b"\x1b[C", "left": b"\x1b[D"}
 EXIT_PROTOCOL = 3

@@ -5,17 +5,16 @@ sampler, the training loss, the processors' conventions and the checkpoint forma
 everything built and tested against `pi05_small` runs unchanged against a real pi05.
 """
 
+import copy
 import math
 
 import torch
 from torch import nn
 
-from lerobot.policies.pi05.modeling_pi05 import PaliGemmaWithExpertModel, PI05Policy, PI05Pytorch
-from lerobot.policies.pretrained import PreTrainedPolicy
+from lerobot.policies.pi05.modeling_pi05 import PI05Policy, PI05Pytorch
 from lerobot.policies.rtc.modeling_rtc import RTCProcessor
-from lerobot.utils.import_utils import require_package
 
-from .configuration_pi05_small import PI05_NUM_HEADS, PI05_NUM_KV_HEADS, PI05SmallConfig
+from .configuration_pi05_small import PI05_NUM_HEADS, PI05_NUM_KV_HEADS, PI05SmallConfig, SmallTowers
 from .tokenizer import VOCAB_SIZE, state_token_ids
 
 @torch.no_grad()
@@ -42,112 +41,99 @@ def init_state_token_embeddings(weight: torch.Tensor, token_ids: list[list[int]]
         weight[ids] = ((value_code * math.sqrt(2.0) + dim_code) * std / math.sqrt(2.0)).to(weight.dtype)
 
 
-class SmallPaliGemmaWithExpertModel(PaliGemmaWithExpertModel):
-    """`PaliGemmaWithExpertModel` with widths, depths, SigLIP size and vocabulary read from a `SmallTowers` config.
+def build_small_towers(towers: nn.Module, config: SmallTowers) -> None:
+    """Rebuild, in place and on the CPU, the two towers of an upstream `PaliGemmaWithExpertModel` that was
+    constructed on the meta device, at the sizes of a `SmallTowers` config.
 
-    pi05's expert is conditioned on time by adaRMS (`expert_adarms=True`); pi0's is not (`pi0_small` passes False;
-    pi0's and pi05's `PaliGemmaWithExpertModel` are the same code in LeRobot 0.6).
+    Upstream's constructor sets every flag (precision, freezing, attention options) and builds both towers from
+    hard-coded sizes (a 257 152-token vocabulary, a SO400M SigLIP). Running it on the meta device keeps all of it
+    at no memory cost; here only the sizes change: the HF configs are upstream's own, copied, with the widths,
+    depths and vocabulary replaced, and the towers are rebuilt with upstream's classes.
     """
+    vlm = copy.deepcopy(towers.paligemma.config)
+    vlm._vocab_size = VOCAB_SIZE  # noqa: SLF001
+    vlm.image_token_index = VOCAB_SIZE
+    text = vlm.text_config
+    text.vocab_size = VOCAB_SIZE
+    text.hidden_size = config.vlm_width
+    text.intermediate_size = config.vlm_mlp_dim
+    text.head_dim = config.head_dim
+    text.num_hidden_layers = config.vlm_depth
+    vision = vlm.vision_config
+    vision.patch_size = config.vision_patch_size
+    vision.hidden_size = config.vision_width
+    vision.intermediate_size = config.vision_mlp_dim
+    vision.num_hidden_layers = config.vision_depth
+    vision.num_attention_heads = config.vision_num_heads
+    # Image tokens are concatenated with language embeddings, so SigLIP projects to the VLM width.
+    vision.projection_dim = config.vlm_width
 
-    def __init__(self, config: PI05SmallConfig, expert_adarms: bool = True):
-        nn.Module.__init__(self)
-        from transformers.models.auto import CONFIG_MAPPING
+    expert = copy.deepcopy(towers.gemma_expert.config)
+    expert.vocab_size = VOCAB_SIZE
+    expert.head_dim = config.head_dim
+    expert.hidden_size = config.expert_width
+    expert.intermediate_size = config.expert_mlp_dim
+    expert.num_hidden_layers = config.vlm_depth
+    if getattr(expert, "use_adarms", False):
+        expert.adarms_cond_dim = config.expert_width
+    for hf in (text, expert):
+        if (hf.num_attention_heads, hf.num_key_value_heads) != (PI05_NUM_HEADS, PI05_NUM_KV_HEADS):
+            raise ValueError(f"upstream's towers now use {hf.num_attention_heads} query / {hf.num_key_value_heads} "
+                             f"KV heads; small towers assume {PI05_NUM_HEADS} / {PI05_NUM_KV_HEADS}.")
 
-        from lerobot.policies.pi_gemma import PaliGemmaForConditionalGenerationWithPiGemma, PiGemmaForCausalLM
+    with torch.device("cpu"):
+        towers.paligemma = type(towers.paligemma)(config=vlm)
+        gemma_expert = type(towers.gemma_expert)(config=expert)
+    gemma_expert.model.embed_tokens = None  # as upstream: the expert reads embeddings, never token ids
+    towers.gemma_expert = gemma_expert
+    if getattr(config, "smooth_state_token_init", False):
+        init_state_token_embeddings(towers.paligemma.model.language_model.embed_tokens.weight, state_token_ids())
+    towers.to_bfloat16_for_selected_params(towers.precision)
+    towers._set_requires_grad()  # noqa: SLF001  (upstream's own constructor step, rerun on the new towers)
 
-        self.freeze_vision_encoder = config.freeze_vision_encoder
-        self.train_expert_only = config.train_expert_only
 
-        vlm = CONFIG_MAPPING["paligemma"]()
-        vlm._vocab_size = VOCAB_SIZE  # noqa: SLF001
-        vlm.image_token_index = VOCAB_SIZE
-        text = vlm.text_config
-        text.hidden_size = config.vlm_width
-        text.intermediate_size = config.vlm_mlp_dim
-        text.num_attention_heads = PI05_NUM_HEADS
-        text.num_key_value_heads = PI05_NUM_KV_HEADS
-        text.head_dim = config.head_dim
-        text.num_hidden_layers = config.vlm_depth
-        text.hidden_activation = "gelu_pytorch_tanh"
-        text.dtype = "float32"
-        text.vocab_size = VOCAB_SIZE
-        text.use_adarms = False
-        text.adarms_cond_dim = None
-        vision = vlm.vision_config
-        vision.image_size = config.image_resolution[0]
-        vision.patch_size = config.vision_patch_size
-        vision.hidden_size = config.vision_width
-        vision.intermediate_size = config.vision_mlp_dim
-        vision.num_hidden_layers = config.vision_depth
-        vision.num_attention_heads = config.vision_num_heads
-        # Image tokens are concatenated with language embeddings, so SigLIP projects to the VLM width.
-        vision.projection_dim = config.vlm_width
-        vision.projector_hidden_act = "gelu_fast"
-        vision.dtype = "float32"
-
-        expert = CONFIG_MAPPING["gemma"](
-            head_dim=config.head_dim,
-            hidden_size=config.expert_width,
-            intermediate_size=config.expert_mlp_dim,
-            num_attention_heads=PI05_NUM_HEADS,
-            num_hidden_layers=config.vlm_depth,
-            num_key_value_heads=PI05_NUM_KV_HEADS,
-            vocab_size=VOCAB_SIZE,
-            hidden_activation="gelu_pytorch_tanh",
-            dtype="float32",
-            use_adarms=expert_adarms,
-            adarms_cond_dim=config.expert_width if expert_adarms else None,
+def build_small_linears(model: nn.Module, shapes: dict[str, tuple[int, int]]) -> None:
+    """Rebuild the named `nn.Linear` children of a model constructed on the meta device at the given (in, out)
+    sizes; then refuse if anything upstream built is still on the meta device (a new width-dependent module)."""
+    with torch.device("cpu"):
+        for name, (fan_in, fan_out) in shapes.items():
+            if getattr(model, name, None) is not None:
+                setattr(model, name, nn.Linear(fan_in, fan_out))
+    left = [name for name, t in [*model.named_parameters(), *model.named_buffers()] if t.is_meta]
+    if left:
+        raise RuntimeError(
+            f"{type(model).__mro__[1].__name__}.__init__ now builds {sorted({n.split('.')[0] for n in left})} "
+            f"from its variant widths, which {type(model).__name__} does not resize yet. Add them to its "
+            "`build_small_linears` call (tests/test_pi05_small_upstream.py shows which)."
         )
-
-        self.paligemma = PaliGemmaForConditionalGenerationWithPiGemma(config=vlm)
-        self.gemma_expert = PiGemmaForCausalLM(config=expert)
-        self.gemma_expert.model.embed_tokens = None
-        if getattr(config, "smooth_state_token_init", False):
-            init_state_token_embeddings(self.paligemma.model.language_model.embed_tokens.weight, state_token_ids())
-
-        self.to_bfloat16_for_selected_params(config.dtype)
-        self._set_requires_grad()
 
 
 class SmallPI05Pytorch(PI05Pytorch):
-    """`PI05Pytorch` whose backbone is `SmallPaliGemmaWithExpertModel`; every method is inherited."""
+    """`PI05Pytorch` at small sizes. Upstream's constructor runs as it is, on the meta device; then only what
+    its hard-coded widths built is rebuilt (`build_small_towers`, `build_small_linears`). Every method is pi05's.
+    """
 
     def __init__(self, config: PI05SmallConfig, rtc_processor: RTCProcessor | None = None):
-        nn.Module.__init__(self)
-        self.config = config
-        self.rtc_processor = rtc_processor
-        if config.image_resolution[0] != config.image_resolution[1]:
-            raise ValueError(f"pi05 expects square images, got image_resolution={config.image_resolution}.")
-
-        self.paligemma_with_expert = SmallPaliGemmaWithExpertModel(config)
-        self.action_in_proj = nn.Linear(config.max_action_dim, config.expert_width)
-        self.action_out_proj = nn.Linear(config.expert_width, config.max_action_dim)
-        self.time_mlp_in = nn.Linear(config.expert_width, config.expert_width)
-        self.time_mlp_out = nn.Linear(config.expert_width, config.expert_width)
-        self.gradient_checkpointing_enabled = False
-        if config.compile_model:
-            torch.set_float32_matmul_precision("high")
-            self.sample_actions = torch.compile(self.sample_actions, mode=config.compile_mode)
-            self.forward = torch.compile(self.forward, mode=config.compile_mode)
+        with torch.device("meta"):
+            super().__init__(config, rtc_processor=rtc_processor)
+        build_small_towers(self.paligemma_with_expert, config)
+        width, vlm_width = config.expert_width, config.vlm_width
+        build_small_linears(self, {
+            "action_in_proj": (config.max_action_dim, width),
+            "action_out_proj": (width, config.max_action_dim),
+            "time_mlp_in": (width, width),
+            "time_mlp_out": (width, width),
+            "proprio_history_proj": (config.max_state_dim, vlm_width),
+        })
 
 
 class PI05SmallPolicy(PI05Policy):
-    """`PI05Policy` built around `SmallPI05Pytorch`. Loading, saving, sampling and training are pi05's."""
+    """`PI05Policy` built around `SmallPI05Pytorch` (upstream's `model_class` hook). Loading, saving, sampling and
+    training are pi05's."""
 
     config_class = PI05SmallConfig
     name = "pi05_small"
-
-    def __init__(self, config: PI05SmallConfig, **kwargs):
-        require_package("transformers", extra="pi")
-        PreTrainedPolicy.__init__(self, config)
-        config.validate_features()
-        self.config = config
-        self.init_rtc_processor()
-        self.model = SmallPI05Pytorch(config, rtc_processor=self.rtc_processor)
-        if config.gradient_checkpointing:
-            self.model.gradient_checkpointing_enable()
-        self.model.to(config.device)
-        self.reset()
+    model_class = SmallPI05Pytorch
 
     def _preprocess_images(self, batch: dict[str, torch.Tensor]) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
         """pi05's preprocessing, then (training only) camera dropout: drop every camera of a sample at once."""

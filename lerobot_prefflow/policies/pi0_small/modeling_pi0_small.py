@@ -1,7 +1,7 @@
 """`pi0_small`: LeRobot's `PI0Policy` with small towers.
 
 Only construction changes (pi0's widths come from the fixed `gemma_2b` / `gemma_300m` variants and a hard-coded
-SigLIP): prefix embedding, prefix forward with KV cache, `embed_suffix(state, x_t, t)`, `denoise_step`, the sampler,
+SigLIP; `SmallPI0Pytorch` resizes them): prefix embedding, prefix forward with KV cache, `embed_suffix(state, x_t, t)`, `denoise_step`, the sampler,
 the loss and the checkpoint format are pi0's own. tests/test_pi0_small_upstream.py guards the constructors.
 """
 
@@ -13,31 +13,26 @@ from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.policies.rtc.modeling_rtc import RTCProcessor
 from lerobot.utils.import_utils import require_package
 
-from ..pi05_small.modeling_pi05_small import SmallPaliGemmaWithExpertModel
+from ..pi05_small.modeling_pi05_small import build_small_linears, build_small_towers
 from .configuration_pi0_small import PI0SmallConfig
 
 
 class SmallPI0Pytorch(PI0Pytorch):
-    """`PI0Pytorch` whose towers are `SmallPaliGemmaWithExpertModel` (no adaRMS, as pi0); every method is pi0's."""
+    """`PI0Pytorch` at small sizes, built as `SmallPI05Pytorch` is: upstream's constructor on the meta device, then
+    its towers (pi0's own `PaliGemmaWithExpertModel`, no adaRMS) and width-dependent projections rebuilt."""
 
     def __init__(self, config: PI0SmallConfig, rtc_processor: RTCProcessor | None = None):
-        nn.Module.__init__(self)
-        self.config = config
-        self.rtc_processor = rtc_processor
-        if config.image_resolution[0] != config.image_resolution[1]:
-            raise ValueError(f"pi0 expects square images, got image_resolution={config.image_resolution}.")
-        self.paligemma_with_expert = SmallPaliGemmaWithExpertModel(config, expert_adarms=False)
+        with torch.device("meta"):
+            super().__init__(config, rtc_processor=rtc_processor)
+        build_small_towers(self.paligemma_with_expert, config)
         width = config.expert_width
-        self.action_in_proj = nn.Linear(config.max_action_dim, width)
-        self.action_out_proj = nn.Linear(width, config.max_action_dim)
-        self.state_proj = nn.Linear(config.max_state_dim, width)
-        self.action_time_mlp_in = nn.Linear(2 * width, width)
-        self.action_time_mlp_out = nn.Linear(width, width)
-        self.gradient_checkpointing_enabled = False
-        if config.compile_model:
-            torch.set_float32_matmul_precision("high")
-            self.sample_actions = torch.compile(self.sample_actions, mode=config.compile_mode)
-            self.forward = torch.compile(self.forward, mode=config.compile_mode)
+        build_small_linears(self, {
+            "action_in_proj": (config.max_action_dim, width),
+            "action_out_proj": (width, config.max_action_dim),
+            "state_proj": (config.max_state_dim, width),
+            "action_time_mlp_in": (2 * width, width),
+            "action_time_mlp_out": (width, width),
+        })
 
 
 class PI0SmallPolicy(PI0Policy):
