@@ -76,7 +76,7 @@ def part_a(tmp: Path) -> None:
     exact = {name: np.quantile(frames, q, axis=0) for name, q in QUANTILES.items()}
     span = frames.max(0) - frames.min(0)
     written = {n: np.asarray(v) for n, v in json.loads((root / "meta" / "stats.json").read_text())[key].items()}
-    augment = compute_quantile_stats_for_dataset(LeRobotDataset("local/goals", root=root))[key]
+    augment = compute_quantile_stats_for_dataset(LeRobotDataset("local/goals", root=root), skip_images=True)[key]
     rules = {"0.7.1 stats.json": written, "0.7.1 augment": augment, "0.6.1 rule": rule_061(root, key)}
 
     print(f"\n(a) {EPISODES} episodes, {len(frames)} frames; observation.state = {NAMES}; "
@@ -96,20 +96,15 @@ def part_a(tmp: Path) -> None:
         lo, hi = np.asarray(rule["q01"]), np.asarray(rule["q99"])
         with np.errstate(divide="ignore", invalid="ignore"):
             normed = 2 * (frames - lo) / (hi - lo) - 1
-        outside = " ".join(f"{100 * np.mean(np.abs(normed[:, d]) > 1):5.1f}%" for d in range(len(NAMES)))
+        outside = " ".join(f"{100 * np.mean(np.abs(normed[:, d]) > 1 + 1e-6):5.1f}%" for d in range(len(NAMES)))
         width = " ".join(f"{w:5.2f}" for w in (hi - lo) / (exact["q99"] - exact["q01"]))
         print(f"  {label:18s} all q {err:.1e}   q01/q99 {err_1_99:.1e}   outside [{outside}]   width [{width}]")
-    for label, rule in rules.items():
-        same = all(np.array_equal(np.asarray(rule[n]), np.asarray(written[n])) for n in ("min", "max", "mean", "std")
-                   if n in rule)
-        if label != "0.7.1 stats.json" and "min" in rule:
-            print(f"  {label}: min/max/mean/std equal to stats.json's bit for bit: {same}; "
-                  f"max |mean diff| {float(np.max(np.abs(rule['mean'] - written['mean']))):.1e}")
-
-
-@contextlib.contextmanager
-def _no_swap():
-    yield
+    step = {name: np.quantile(frames, q, axis=0, method="inverted_cdf") for name, q in QUANTILES.items()}
+    hist_err = max(float(np.max(np.abs(augment[q] - step[q]) / span)) for q in QUANTILES)
+    print(f"  0.7.1 augment vs np.quantile(method='inverted_cdf'), the definition its histogram search follows: "
+          f"worst {hist_err:.1e} of the range ({hist_err * 5000:.1f} of its 5000 bins)")
+    diff = max(float(np.max(np.abs(np.asarray(augment[n]) - written[n]))) for n in ("min", "max", "mean", "std"))
+    print(f"  0.7.1 augment's min/max/mean/std vs stats.json's: max |difference| {diff:.1e}")
 
 
 def chunk_dataset(root: Path, lengths: list[int], swap) -> str:
@@ -139,7 +134,10 @@ def chunk_dataset(root: Path, lengths: list[int], swap) -> str:
 
 
 def part_b(tmp: Path) -> None:
-    swaps = {"none (LeRobot 0.7.1 as is)": _no_swap}
+    import datasets
+
+    datasets.disable_progress_bars()  # loading a dataset in (a) turned them back on
+    swaps = {"none (LeRobot 0.7.1 as is)": contextlib.nullcontext}
     with contextlib.suppress(ImportError):
         from lerobot_prefflow.data.writer import _single_frame_stats_fix
 
@@ -159,9 +157,9 @@ def main() -> None:
     import lerobot
 
     logging.disable(logging.WARNING)
-    from datasets.utils.logging import disable_progress_bar
+    import datasets
 
-    disable_progress_bar()
+    datasets.disable_progress_bars()
     print(f"LeRobot {lerobot.__version__}")
     tmp = Path(tempfile.mkdtemp(prefix="lerobot07-stats-"))
     try:

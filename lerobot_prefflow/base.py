@@ -20,6 +20,7 @@ from safetensors import safe_open
 
 from lerobot.configs.policies import PreTrainedConfig
 from lerobot.policies.pretrained import PreTrainedPolicy
+from lerobot.policies.utils import rename_legacy_vision_model_keys
 from lerobot.processor import PolicyProcessorPipeline
 from lerobot.processor.converters import (
     batch_to_transition,
@@ -222,10 +223,15 @@ def _verify_loaded(policy: PreTrainedPolicy, weights_file: Path) -> None:
         file_keys = list(fh.keys())
         if not file_keys:
             raise BaseResolutionError(f"{weights_file} holds no tensors.")
-        # Compare a spread of tensors; pi05 prefixes keys with "model." when it loads them.
+        # Name the file's tensors as loading did: LeRobot's load hook renames SigLIP keys saved before
+        # transformers 5.6 (`vision_tower.vision_model.*` -> `vision_tower.*`), and pi05 prefixes "model.".
+        loaded_as = {key: key for key in file_keys}
+        rename_legacy_vision_model_keys(policy, loaded_as, "")
+        loaded_as = {file_key: new for new, file_key in loaded_as.items()}
         probe = file_keys[:: max(1, len(file_keys) // 8)] + [file_keys[-1]]
         for key in probe:
-            model_key = key if key in state else f"model.{key}"
+            name = loaded_as[key]
+            model_key = name if name in state else f"model.{name}"
             if model_key not in state:
                 continue  # renamed by pi05's key fixer; the other probes decide
             if not torch.equal(state[model_key].detach().cpu().to(torch.float32),
@@ -234,7 +240,7 @@ def _verify_loaded(policy: PreTrainedPolicy, weights_file: Path) -> None:
                     f"The base policy's weights do not match {weights_file} (tensor `{key}` differs): its "
                     "from_pretrained returned a randomly initialised model. Check that the checkpoint is complete."
                 )
-        matched = sum((k in state) or (f"model.{k}" in state) for k in file_keys)
+        matched = sum((n in state) or (f"model.{n}" in state) for n in loaded_as.values())
     if matched < 0.9 * len(state):
         raise BaseResolutionError(
             f"Only {matched} of the base policy's {len(state)} tensors are in {weights_file}: the base would run with "

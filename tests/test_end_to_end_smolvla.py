@@ -52,6 +52,9 @@ def test_lerobot_train_trains_smolvla_small_into_a_prefflow_base(tmp_path):
     assert json.loads((ckpt / "config.json").read_text())["type"] == "smolvla_small"
     steps = json.loads((ckpt / "policy_preprocessor.json").read_text())["steps"]
     tokenizer = next(s for s in steps if s["registry_name"] == "smolvla_small_tokenizer_processor")
-    assert tokenizer["config"].get("tokenizer_name") is None  # rebuilt from code on load: no local path recorded
+    # no machine path recorded: LeRobot 0.7 saves the tokenizer inside the checkpoint (`tokenizer/`), and our step
+    # rebuilds it from code on load anyway
+    assert tokenizer["config"].get("tokenizer_name") in (None, "tokenizer")
+    assert not (ckpt / "tokenizer").exists() or (ckpt / "tokenizer" / "tokenizer_config.json").is_file()
     policy = make_policy(ckpt)
     assert type(policy.backbone).__name__ == "SmolVLABackbone" and policy.backbone.action_dim == 4

@@ -19,6 +19,7 @@ from types import SimpleNamespace
 import pytest
 import torch
 from huggingface_hub import HfApi, constants
+from huggingface_hub.repocard import RepoCard
 from huggingface_hub.utils import filter_repo_objects
 from safetensors import safe_open
 from safetensors.torch import load_file, save_file
@@ -36,6 +37,8 @@ EXPECTED_FILES = {
     "policy_preprocessor.json", "policy_preprocessor_step_4_prefflow_base_normalizer.safetensors",
     "policy_preprocessor_step_5_prefflow_chunk_normalizer.safetensors",
     "policy_postprocessor.json", "policy_postprocessor_step_1_prefflow_base_unnormalizer.safetensors",
+    # LeRobot 0.7's tokenizer step saves the base's (small, code-built) tokenizer with the preprocessor
+    "tokenizer/tokenizer.json", "tokenizer/tokenizer_config.json",
 }
 
 
@@ -115,6 +118,8 @@ def trained(tmp_path_factory, base_dir, pairs_dir):
     out = tmp_path_factory.mktemp("run") / "out"
     try:
         recorder = HubRecorder().install(monkeypatch)
+        # LeRobot 0.7's own card (the last commit) is validated by the Hub's YAML endpoint: offline, skip that call.
+        monkeypatch.setattr(RepoCard, "validate", lambda self, *args, **kwargs: None)
         monkeypatch.setenv("HF_TOKEN", "hf_test_token")
         monkeypatch.setenv("PREFFLOW_CARD_METRIC_FRAMES", "64")
         monkeypatch.setattr(sys, "argv", [
@@ -132,12 +137,15 @@ def trained(tmp_path_factory, base_dir, pairs_dir):
 
 
 # -------------------------------------------------------------------------------------------------------------
-def test_train_push_uploads_scorer_only_and_our_card_is_final(trained, base_dir):
+def test_train_push_uploads_scorer_only_then_lerobots_card(trained, base_dir):
+    """LeRobot 0.7's publish: our scorer-only commit with our card, the two processors, then LeRobot's card and
+    train config (docs/hub.md says to run prefflow-push for our card)."""
     recorder, out = trained
-    assert [c["repo_id"] for c in recorder.commits] == ["alice/scorer"] * 3  # model+card, preprocessor, postprocessor
-    first, *processor_commits = recorder.commits
-    assert "README.md" in first["files"] and all("README.md" not in c["files"] for c in processor_commits)
-    assert first["token"] == "hf_test_token"
+    assert [c["repo_id"] for c in recorder.commits] == ["alice/scorer"] * 4
+    model_commit, *processor_commits, card_commit = recorder.commits
+    assert "README.md" in model_commit["files"] and all("README.md" not in c["files"] for c in processor_commits)
+    assert set(card_commit["files"]) == {"README.md", "train_config.json"}
+    assert model_commit["token"] == "hf_test_token"
 
     repo = recorder.repos["alice/scorer"]
     assert set(repo) == EXPECTED_FILES
@@ -154,14 +162,12 @@ def test_train_push_uploads_scorer_only_and_our_card_is_final(trained, base_dir)
     assert config["base_path"] == str(base_dir)
     assert config["base_fingerprint"] == fingerprint_weights(base_dir / "model.safetensors")
 
-    card = repo["README.md"].decode()
-    assert "PreferenceFlow" in card and "This is a **prefflow** policy trained with" not in card  # not LeRobot's
-    assert config["base_fingerprint"] in card
-    assert "| scored steps K | 10 |" in card and "| λ_zero (zero-gradient loss weight) | 0.1 |" in card
-    assert "Computed on 16 pairs and 16 anchors" in card  # the synthetic set: 2 pair + 2 anchor episodes of 8
-    assert "| pair accuracy (F(a^H) > F(a^R)) | " in card and "n/a" not in card.split("## Results")[0]
-    assert "lerobot-eval --policy.path=alice/scorer" in card
-    assert "Trained for 4 steps, batch size 8" in card
+    ours = model_commit["files"]["README.md"].decode()
+    assert "PreferenceFlow" in ours and config["base_fingerprint"] in ours
+    assert "| scored steps K | 10 |" in ours and "| λ_zero (zero-gradient loss weight) | 0.1 |" in ours
+    assert "lerobot-eval --policy.path=alice/scorer" in ours
+    final = repo["README.md"].decode()
+    assert final == card_commit["files"]["README.md"].decode() and "PreferenceFlow" not in final
 
 
 def test_card_rendering_with_real_values(base_dir):

@@ -253,28 +253,34 @@ def test_seed_ranges_are_disjoint():
 
 
 def test_env_config_features_and_vector_env():
-    from lerobot.envs.utils import env_to_policy_features, preprocess_observation
+    """LeRobot 0.7 builds the env from the config's `sim_settings()` (`lerobot.envs.make_env`) as a `LocalVectorEnv`
+    returning canonical observations; the descriptor names the state and action components."""
+    from lerobot.envs import make_env
+    from lerobot.envs.utils import env_to_policy_features
 
     from lerobot_prefflow.sim.configuration import PrefFlowInsertionEnvConfig
+    from lerobot_prefflow.sim.tasks import ACTION_NAMES, STATE_NAMES
 
     cfg = PrefFlowInsertionEnvConfig(task="ethernet", episode_length=20, split="deploy")
-    assert cfg.type == "prefflow_insertion" and cfg.gym_id == "prefflow_insertion/ethernet"
+    assert cfg.type == "prefflow_insertion" and cfg.gym_id == "lerobot_prefflow/ethernet"
     pf = env_to_policy_features(cfg)
     assert pf["observation.state"].shape == (10,) and pf["action"].shape == (4,)
     assert {k: v.shape for k, v in pf.items() if k.startswith("observation.images")} == {
         f"observation.images.{c}": (3, 64, 64) for c in ("wrist", "front", "side")
     }
-    vec = cfg.create_envs(n_envs=2, use_async_envs=False)["prefflow_insertion"][0]
+    vec = make_env(cfg, n_envs=2, use_async_envs=False)["ethernet"][0]
     try:
         obs, info = vec.reset(seed=[0, 1])
-        assert list(vec.call("_max_episode_steps")) == [20, 20]
+        assert vec.call("_max_episode_steps") == (20, 20)
         assert list(vec.call("task_description")) == ["insert the ethernet cable into the port"] * 2
-        batch = preprocess_observation(obs)
-        assert batch["observation.images.front"].shape == (2, 3, 64, 64)
-        assert batch["observation.state"].shape == (2, 10)
-        _, _, _, _, info = vec.step(np.stack([vec.envs[i].unwrapped.target for i in range(2)]))
-        assert info["is_success"].shape == (2,)
-        assert vec.envs[0].unwrapped.split == "deploy"
+        assert obs["observation.images.front"].shape == (2, 64, 64, 3)
+        assert obs["observation.state"].shape == (2, 10)
+        state = next(f for f in vec.descriptor.features if f.name == "observation.state")
+        assert state.names == STATE_NAMES and vec.descriptor.action_feature.names == ACTION_NAMES
+        assert vec.descriptor.control_mode == "position"
+        assert vec.descriptor.config["kwargs"]["gym_kwargs"]["split"] == "deploy"
+        _, _, _, _, info = vec.step(obs["observation.state"][:, :4])  # hold the tip where it is
+        assert info["is_success"].shape == (2,) and not info["is_success"].any()
     finally:
         vec.close()
     with pytest.raises(ValueError, match="ethernet"):
@@ -293,23 +299,35 @@ def test_configuration_module_imports_without_mujoco():
     assert out.stdout.strip().endswith("ok")
 
 
-def test_vector_env_reports_success_in_final_info_like_lerobot_eval_reads_it():
+def test_vector_env_reports_success_like_lerobot_eval_reads_it():
+    """The expert's actions, found on a plain gym env, replayed on LeRobot's vector env with the same seed: the
+    episode terminates with success in `info["is_success"]`, where lerobot-eval 0.7 reads it (no autoreset)."""
+    from lerobot.envs import make_env
+
     from lerobot_prefflow.sim.configuration import PrefFlowInsertionEnvConfig
 
-    cfg = PrefFlowInsertionEnvConfig(task="usb", obs_type="agent_pos")
-    vec = cfg.create_envs(n_envs=1)["prefflow_insertion"][0]
+    seed = seeds.EVAL_SEED_BASE
+    env = gym.make(sim.gym_id("usb"), observation_type="agent_pos")
+    env.reset(seed=seed)
+    base = env.unwrapped
+    expert = ScriptedExpert(base.spec_task, seed=0)
+    expert.reset(base.privileged_state())
+    actions = []
+    for _ in range(200):
+        actions.append(expert.act(base.privileged_state()))
+        _, _, term, trunc, _ = env.step(actions[-1])
+        if term or trunc:
+            break
+    assert term and not trunc
+    env.close()
+
+    vec = make_env(PrefFlowInsertionEnvConfig(task="usb", obs_type="agent_pos"), n_envs=1)["usb"][0]
     try:
-        vec.reset(seed=[seeds.EVAL_SEED_BASE])
-        base = vec.envs[0].unwrapped
-        expert = ScriptedExpert(base.spec_task, seed=0)
-        expert.reset(base.privileged_state())
-        for _ in range(200):
-            _, reward, term, trunc, info = vec.step(expert.act(base.privileged_state())[None])
-            if term[0] or trunc[0]:
-                break
+        vec.reset(seed=[seed])
+        for action in actions:
+            _, reward, term, trunc, info = vec.step(np.asarray(action, np.float32)[None])
         assert term[0] and not trunc[0] and reward[0] == 1.0
-        # gymnasium >= 1.0 with AutoresetMode.SAME_STEP: lerobot-eval reads info["final_info"]["is_success"]
-        assert bool(info["final_info"]["is_success"][0]) is True
+        assert bool(info["is_success"][0]) is True
     finally:
         vec.close()
 

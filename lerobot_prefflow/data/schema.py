@@ -25,6 +25,9 @@ Output episodes mirror source episodes (takeover rollouts and demos kept apart),
 
 from __future__ import annotations
 
+# Columns that only the training loss reads; a deployed policy never receives them (see
+# PrefflowConfig.validate_features).
+TRAINING_ONLY_PREFIX = "observation.prefflow."
 HUMAN_CHUNK = "observation.prefflow.human_chunk"
 ROBOT_CHUNK = "observation.prefflow.robot_chunk"
 ROLE = "observation.prefflow.role"

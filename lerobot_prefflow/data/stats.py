@@ -1,13 +1,25 @@
-"""Exact dataset quantiles for pi05's QUANTILES normalisation.
+"""Exact dataset quantiles for pi05's QUANTILES normalisation (still needed on LeRobot 0.7.1).
 
-LeRobot 0.6.1 writes ``meta/stats.json`` quantiles as the frame-weighted *mean of per-episode quantiles*
-(``aggregate_feature_stats``; huggingface/lerobot#4156, fix pending in #3801). That pulls q01/q99 inwards, and for
-a feature that is constant within an episode (a port-pose estimate, a goal) it collapses q01 = q99, so pi05's
-normaliser maps states far outside [-1, 1] and its 256-bin state tokens saturate. Measured on 50 simulated USB
-demos: tip x spans ±29 mm but stats.json said q01 = −10.4 mm, q99 = 7.5 mm; the port estimate's q01 = q99.
+What LeRobot writes to ``meta/stats.json`` while recording (``save_episode`` → ``aggregate_stats``) is not the
+quantiles of the dataset:
 
-:func:`write_global_quantiles` recomputes the quantiles over all frames from the dataset's parquet files and
-rewrites them in ``meta/stats.json`` (min, max, mean and std, which LeRobot aggregates correctly, are kept).
+* 0.6.1 wrote the frame-weighted *mean* of per-episode quantiles (huggingface/lerobot#4156): tails pulled inwards,
+  and a feature constant within an episode (a port-pose estimate, a goal) collapsed to q01 = q99, so pi05's normaliser
+  mapped states far outside [-1, 1] and its 256-bin state tokens saturated. Measured on 50 simulated USB demos: tip x
+  spans ±29 mm but stats.json said q01 = −10.4 mm, q99 = 7.5 mm; the port estimate's q01 = q99.
+* 0.7.1 (lerobot#3804) keeps an *envelope* instead: the min over episodes of the per-episode q01/q10/q50 and the max
+  of their q90/q99. Nothing collapses any more, but q01/q99 sit near the dataset's min/max (a per-episode q01 of an
+  episode of ≤ 100 frames is that episode's min) and q10/q50/q90 mean nothing. ``benchmarks/lerobot07_stats.py``
+  (40 episodes): q01/q99 off by up to 21 % of the feature's range, pi05's [-1, 1] span up to 1.5× too wide, the median
+  of a per-episode constant reported as its minimum (50 % of the range off).
+
+LeRobot 0.7.1's own global rule lives only in ``lerobot/scripts/augment_dataset_quantile_stats.py`` (one 5000-bin
+histogram per feature over all episodes; within 2e-3 of the range of the exact q01/q99 on that benchmark), and its
+CLI always pushes the dataset to the Hub and re-tags it, so it cannot fix a local recording offline.
+
+:func:`write_global_quantiles` therefore still recomputes q01..q99 exactly (``np.quantile`` over every frame of the
+numeric 1-D features, read from the parquet files; no video is decoded) and rewrites them in ``meta/stats.json``;
+min, max, mean and std, which LeRobot aggregates correctly, are kept.
 
     python -m lerobot_prefflow.data.stats --root <dataset root>
 """

@@ -78,10 +78,13 @@ def _frame(item: dict, cameras, features: dict, human: np.ndarray, robot: np.nda
 
 @contextlib.contextmanager
 def _single_frame_stats_fix():
-    """LeRobot 0.6.1's `get_feature_stats` reduces an (N, K, A) feature to (A,) stats when N ≥ 2 but keeps
-    (K, A) when N = 1, so a 1-frame episode (a takeover segment of exactly K frames) breaks `aggregate_stats`.
+    """LeRobot's `get_feature_stats` (0.6.1 and still 0.7.1) reduces an (N, K, A) feature to (A,) stats when N ≥ 2
+    but keeps (K, A) when N = 1 (its fewer-than-2-rows path reduces axis 0 only), so a 1-frame episode (a takeover
+    segment of exactly K frames) breaks `aggregate_stats` ("all input arrays must have the same shape").
     While writing, stats of such an episode are computed on its frame taken twice: same min/max/mean/std/quantiles,
-    the shapes of the N ≥ 2 path; the count stays 1."""
+    the shapes of the N ≥ 2 path; the count stays 1. 0.7.1 still imports `compute_episode_stats` into
+    `lerobot.datasets.dataset_writer`, which is what is swapped; measured in `benchmarks/lerobot07_stats.py`,
+    asserted in `tests/test_data_stats.py` (drop this when that test's unpatched case stops raising)."""
     import lerobot.datasets.dataset_writer as writer_mod
 
     original = writer_mod.compute_episode_stats

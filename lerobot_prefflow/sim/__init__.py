@@ -1,6 +1,6 @@
 """Simulated precision-insertion benchmark (MuJoCo + gymnasium) for PreferenceFlow.
 
-Importing this package registers the gym ids ``prefflow_insertion/<task>`` (task in ethernet, usb, sata,
+Importing this package registers the gym ids ``lerobot_prefflow/<task>`` (task in ethernet, usb, sata,
 charger) without importing MuJoCo; the env module is loaded on ``gym.make``. The LeRobot ``EnvConfig``
 (``--env.type=prefflow_insertion``) lives in :mod:`lerobot_prefflow.sim.configuration`.
 """
@@ -11,9 +11,10 @@ import gymnasium as gym
 
 from lerobot_prefflow.sim.tasks import SPLITS, TASKS
 
-# gymnasium namespaces cannot contain dots, so the namespace is the LeRobot env type rather than the module path;
-# the EnvConfig's ``package_name`` is this module, which ``create_envs`` imports to register them.
-GYM_NAMESPACE = "prefflow_insertion"
+# The namespace is a module whose import registers the ids (importing `lerobot_prefflow` imports this package):
+# LeRobot 0.7 builds every env in a worker process from `gym_id` alone and, for an id not yet registered there,
+# imports the id's namespace (lerobot/sim/integrations/gym.py, `_make`). gymnasium namespaces cannot hold dots.
+GYM_NAMESPACE = "lerobot_prefflow"
 DEFAULT_EPISODE_LENGTH = 300  # 10 s at 30 Hz
 # Bumped whenever observations, splits or the expert change, so cached benchmark stages are rebuilt.
 # 2: the port-detector estimate joined the state (13 dims) and datasets carry exact global quantiles.

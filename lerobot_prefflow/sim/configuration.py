@@ -17,7 +17,7 @@ from lerobot.envs.configs import EnvConfig
 from lerobot.utils.constants import ACTION, OBS_IMAGES, OBS_STATE
 
 import lerobot_prefflow.sim as _sim  # registers the gym ids (gymnasium only)
-from lerobot_prefflow.sim.tasks import ACTION_NAMES, SPLITS, STATE_NAMES, TASKS, get_split
+from lerobot_prefflow.sim.tasks import ACTION_NAMES, SPLITS, STATE_NAMES, TASKS, get_split, get_task
 
 CAMERAS = ("wrist", "front", "side")
 STATE_DIM = len(STATE_NAMES)
@@ -82,13 +82,24 @@ class PrefFlowInsertionEnvConfig(EnvConfig):
 
     @property
     def package_name(self) -> str:
-        # The module whose import registers the gym ids (EnvConfig.create_envs imports it if they are missing).
-        return "lerobot_prefflow.sim"
+        # The module whose import registers the gym ids; LeRobot imports it in each env worker (`gym_id`'s namespace).
+        return _sim.GYM_NAMESPACE
 
     @property
     def gym_id(self) -> str:
-        # gymnasium namespaces cannot contain dots, so the id's namespace is the env type, not package_name.
         return _sim.gym_id(self.task)
+
+    def sim_settings(self) -> dict:
+        """LeRobot 0.7's description of the simulator (`lerobot.envs.make_env` builds the env from it): a gym env, with
+        absolute tip targets as actions (`position`, not the default `delta`) and named state and action
+        components, which LeRobot's env descriptor carries into datasets and into `--robot.type=sim`."""
+        settings = super().sim_settings()
+        settings.update(control_mode="position", semantics=f"{self.type}-position-v1",
+                        state_names=STATE_NAMES, action_names=ACTION_NAMES)
+        # The language prompt: LeRobot reads `task_description` off the gym.make wrapper, which does not forward
+        # attributes to our env, so without this the prompt would be the task's name ("usb").
+        settings["kwargs"]["instruction"] = get_task(self.task).description
+        return settings
 
     @property
     def gym_kwargs(self) -> dict:

@@ -12,6 +12,7 @@ from lerobot.optim import AdamWConfig, CosineDecayWithWarmupSchedulerConfig
 from lerobot.policies.rtc.configuration_rtc import RTCConfig
 
 from ...backbones.protocol import FEATURE_SOURCES, FeatureSource
+from ...data.schema import TRAINING_ONLY_PREFIX
 from ...guidance_schedule import SCHEDULES, GuidanceSchedule
 
 InferenceMode = Literal["guided", "rerank", "base"]
@@ -124,6 +125,7 @@ class PrefflowConfig(PreTrainedConfig):
 
     def __post_init__(self):
         super().__post_init__()
+        self.drop_training_only_features()  # also for checkpoints saved before this rule
         positive = {
             "scored_steps": self.scored_steps, "scorer_width": self.scorer_width, "scorer_heads": self.scorer_heads,
             "scorer_layers": self.scorer_layers, "temperature": self.temperature,
@@ -196,6 +198,15 @@ class PrefflowConfig(PreTrainedConfig):
                 "prefflow needs a frozen base policy: pass `--policy.base_path=<pi05, pi0 or SmolVLA checkpoint folder "
                 "or Hub id>`."
             )
+        self.drop_training_only_features()
+
+    def drop_training_only_features(self) -> None:
+        """Keep only what a deployed policy observes in `input_features`: lerobot-train lists every dataset column,
+        the pairs' `observation.prefflow.*` ones included, but LeRobot 0.7 admits a checkpoint to a simulator
+        (`lerobot.envs.utils.validate_checkpoint`) or the policy server only if every input feature is provided."""
+        if self.input_features:
+            self.input_features = {k: v for k, v in self.input_features.items()
+                                   if not k.startswith(TRAINING_ONLY_PREFIX)}
 
     def get_optimizer_preset(self) -> AdamWConfig:
         return AdamWConfig(

@@ -1,7 +1,8 @@
 """The Hub behaviour of `PrefflowPolicy`: our model card, scorer-only uploads and safe loading.
 
-LeRobot 0.6.1's end of training calls `policy.push_model_to_hub(cfg, state_dict=..., dataset_meta=...)`, then pushes
-the processors (see `lerobot_prefflow.hub`); `from_pretrained` (lerobot-eval's `make_policy`) downloads only
+LeRobot 0.7's end of training (`lerobot.common.train_utils.publish_trained_model`) calls `policy.push_to_hub(repo_id,
+...)` (ours: the scorer only, with our card), pushes the processors, then commits LeRobot's own generic card and
+`train_config.json` last (see `lerobot_prefflow.hub`); `from_pretrained` (lerobot-eval's `make_policy`) downloads only
 `*.json` + `*.safetensors` of the scorer before LeRobot reads it.
 """
 
@@ -17,10 +18,8 @@ from typing import Any
 
 from ...base import BASE_WEIGHTS, BaseResolutionError
 from ...hub.card import dataset_context, render_model_card, training_context
-from ...hub.card_metrics import compute_card_metrics
 from ...hub.download import adopt_trained_fields, base_needed_message, download_scorer
-from ...hub.upload import PushError, finalize_staged, require_repo_id, require_token, upload_scorer_folder
-from .processor_prefflow import make_prefflow_pre_post_processors
+from ...hub.upload import finalize_staged, require_repo_id, require_token, upload_scorer_folder
 
 logger = logging.getLogger(__name__)
 
@@ -71,37 +70,14 @@ class PrefflowHubMixin:
         logger.info("prefflow: scorer pushed to %s", getattr(getattr(commit, "repo_url", None), "url", repo_id))
         return commit
 
-    # -- lerobot-train's end-of-training upload ---------------------------------------------------------------------
-    def push_model_to_hub(self, cfg, peft_model=None, state_dict=None, dataset_meta=None):
-        """Replaces `PreTrainedPolicy.push_model_to_hub` (called by lerobot-train 0.6.1 at the end of training,
-        before it pushes the processors): scorer files + train config + our card, one commit."""
-        if peft_model is not None:
-            raise PushError("prefflow does not support PEFT (`--policy.use_peft`): only the small scorer is trained.")
-        repo_id = require_repo_id(self.config.repo_id)
-        token = require_token()
-        metrics = None
-        if cfg is not None and getattr(cfg, "dataset", None) is not None:
-            try:
-                preprocessor, _ = make_prefflow_pre_post_processors(self.config)
-            except Exception as err:  # noqa: BLE001
-                logger.warning("prefflow: could not rebuild the preprocessor for card metrics: %s", err)
-            else:
-                metrics = compute_card_metrics(self, preprocessor, cfg.dataset.repo_id, cfg.dataset.root,
-                                               cfg.dataset.episodes, cfg.dataset.revision,
-                                               getattr(cfg.dataset, "eval_split", 0.0))
-        return self._stage_and_upload(
-            repo_id, token=token, private=self.config.private, state_dict=state_dict, cfg=cfg,
-            dataset_meta=dataset_meta, metrics=metrics,
-            dataset_repo_id=getattr(getattr(cfg, "dataset", None), "repo_id", None),
-            commit_message="Upload PreferenceFlow scorer, train config and model card",
-        )
-
     # -- policy.push_to_hub(...) / save_pretrained(push_to_hub=True) ----------------------------------------------
     def push_to_hub(self, repo_id: str, *, commit_message: str | None = None, private: bool | None = None,
                     token: str | None = None, branch: str | None = None, create_pr: bool | None = None,
                     allow_patterns=None, ignore_patterns=None, delete_patterns=None, card_kwargs: dict | None = None):
         """Scorer-only upload with our card (no processors: push them with `preprocessor.push_to_hub(repo_id)`
-        or publish a whole checkpoint with `prefflow-push`)."""
+        or publish a whole checkpoint with `prefflow-push`). lerobot-train 0.7 calls this first when it publishes;
+        its last commit then replaces README.md with LeRobot's generic card (no hook chooses the card there), so
+        `prefflow-push` is what publishes our card with held-out metrics."""
         card_kwargs = card_kwargs or {}
         return self._stage_and_upload(
             require_repo_id(repo_id), token=require_token(token), private=private, branch=branch,

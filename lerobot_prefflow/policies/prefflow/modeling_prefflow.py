@@ -17,6 +17,7 @@ from pathlib import Path
 import torch
 from torch import Tensor
 
+from lerobot.policies.chunk import ChunkPolicySpec, ExecutionMode
 from lerobot.policies.common.flow_matching import euler_integrate
 from lerobot.policies.pretrained import PreTrainedPolicy, T
 from lerobot.policies.rtc.modeling_rtc import RTCProcessor
@@ -232,6 +233,12 @@ class PrefflowPolicy(PrefflowHubMixin, PreTrainedPolicy):
     # ---------------------------------------------------------------------------------- real-time chunking
     def supports_rtc(self) -> bool:
         return True
+
+    def chunk_inference_spec(self) -> ChunkPolicySpec:
+        """What LeRobot 0.7's chunk runner (lerobot-rollout's async inference, lerobot-policy-server) plans with:
+        the frozen base's horizon, since `PrefflowConfig` has no `chunk_size` of its own; RTC guided, not trained."""
+        return ChunkPolicySpec(prediction_steps=self.backbone.chunk_size, execution_steps=self.config.n_action_steps,
+                               modes=(ExecutionMode.CHUNK, ExecutionMode.RTC_GUIDED), training_max_delay=0)
 
     def init_rtc_processor(self) -> None:
         """Build the RTC processor from `config.rtc_config` (as `PI05Policy.init_rtc_processor`); lerobot-rollout
