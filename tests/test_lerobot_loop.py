@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 BIN = Path(sys.executable).parent
 REPO = Path(__file__).resolve().parents[1]
@@ -198,6 +199,36 @@ def test_the_robot_writes_one_result_line_per_finished_episode(devices, tmp_path
     assert [(r["episode"], r["seed"], r["steps"], r["success"], r["time_limit"]) for r in lines] == \
         [(0, 300_000, 5, False, True), (1, 300_001, 5, False, True)]
     assert {r["task"] for r in lines} == {"usb"} and robot.session.episode.index == 2
+
+
+def test_a_results_file_of_another_run_is_refused_unless_appending(devices, tmp_path):
+    results = tmp_path / "results.jsonl"
+    results.write_text('{"episode": 0}\n')
+    with pytest.raises(FileExistsError, match="results_append=true"):
+        devices({"results_file": str(results)}, {"mode": "demo"})
+    robot, _ = devices({"results_file": str(results), "results_append": True}, {"mode": "demo"})
+    assert robot.is_connected and results.read_text() == '{"episode": 0}\n'
+
+
+@pytest.mark.parametrize("seeded", [True, False])
+def test_each_episode_seeds_the_policys_noise_with_its_own_seed(devices, seeded):
+    """Paired deployments: at an episode's first observation torch's generator is seeded with the episode's seed,
+    so two policies on the same seeds draw the same flow noise (torch.initial_seed() reads the last manual seed)."""
+    torch.manual_seed(12345)
+    robot, teleop = devices({"episode_length": 3, "hold_steps": 1, "seeds": "evaluation",
+                             "seed_policy_noise": seeded}, {"mode": "demo"})
+    first_draws = {}
+    for _ in range(9):  # 3 steps + 1 held, twice, then episode 2
+        robot.get_observation()
+        draw = torch.randn(3)  # the policy's first draw after this observation
+        first_draws.setdefault((robot.session.episode.index, robot.session.episode.seed), draw)
+        robot.send_action(teleop.get_action())
+    assert [key for key in first_draws] == [(0, 300_000), (1, 300_001), (2, 300_002)]
+    for (_, seed), draw in first_draws.items():
+        paired = torch.equal(draw, torch.randn(3, generator=torch.Generator().manual_seed(seed)))
+        assert paired == seeded, seed
+    if not seeded:
+        assert torch.initial_seed() == 12345
 
 
 def test_a_teleop_without_its_robot_says_how_to_pair_them(tmp_path):

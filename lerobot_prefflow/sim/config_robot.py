@@ -42,9 +42,15 @@ class PrefflowSimRobotConfig(RobotConfig):
             itself; the scripted human can hold it longer (never during a correction or a recorded demo).
         results_file: append one JSON line per finished episode here (``episode``, ``seed``, ``success``,
             ``steps``, ...): how success is measured under ``lerobot-rollout``, which records no outcome itself.
+        results_append: append to an existing, non-empty ``results_file`` (another run's lines stay in it); by
+            default the robot refuses such a file, so that one file never mixes two runs.
         stop_after_episodes: once this many episodes have finished, stop the LeRobot command as an operator's
             Ctrl-C would (SIGINT to this process: LeRobot's signal handler ends the loop and tears down cleanly);
             0 = never.
+        seed_policy_noise: at the first observation of every episode, seed torch's global generator with the
+            episode's seed, so the policy's flow noise is a function of the episode: two deployments on the same
+            seeds then differ only by the policy (paired). Exact under synchronous inference; RTC's inference
+            thread draws its noise at times of its own.
     """
 
     sim_id: str = DEFAULT_SIM_ID
@@ -57,7 +63,9 @@ class PrefflowSimRobotConfig(RobotConfig):
     episode_length: int = 300
     hold_steps: int = 10
     results_file: str | None = None
+    results_append: bool = False
     stop_after_episodes: int = 0
+    seed_policy_noise: bool = True
 
     def __post_init__(self):
         # RobotConfig.__post_init__ only checks a `cameras` dict of camera configs, which this config has not.

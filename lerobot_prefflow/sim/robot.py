@@ -49,6 +49,7 @@ from functools import cached_property
 from pathlib import Path
 
 import numpy as np
+import torch
 
 from lerobot.robots.robot import Robot
 from lerobot.utils.errors import DeviceAlreadyConnectedError, DeviceNotConnectedError
@@ -69,9 +70,13 @@ class EpisodeResults:
     A session observer (:class:`~lerobot_prefflow.sim.session.SessionObserver`) that never holds the robot.
     """
 
-    def __init__(self, path: str | None, stop_after: int, describe: dict):
+    def __init__(self, path: str | None, stop_after: int, describe: dict, append: bool = False):
         self.path = Path(path) if path else None
         if self.path is not None:
+            if not append and self.path.is_file() and self.path.stat().st_size > 0:
+                raise FileExistsError(
+                    f"--robot.results_file={self.path} already holds results of another run; pass a new file, remove "
+                    "it, or add --robot.results_append=true to append to it.")
             self.path.parent.mkdir(parents=True, exist_ok=True)
         self.stop_after = int(stop_after)
         self.describe = describe
@@ -106,6 +111,11 @@ class EpisodeResults:
             os.kill(os.getpid(), signal.SIGINT)
 
 
+def seed_policy_noise(seed: int) -> None:
+    """Seed torch's global generator, from which LeRobot's flow policies draw their initial noise."""
+    torch.manual_seed(seed)
+
+
 class PrefflowSimRobot(Robot):
     config_class = PrefflowSimRobotConfig
     name = "prefflow_sim"
@@ -114,6 +124,7 @@ class PrefflowSimRobot(Robot):
         super().__init__(config)
         self.config = config
         self.session: SimSession | None = None
+        self._noise_seeded_for: int | None = None  # the episode whose seed last seeded the policy's noise
         # LeRobot only counts a robot's cameras (image-writer threads); the images come from the env's renderer.
         self.cameras = {name: (config.image_size, config.image_size, 3) for name in config.camera_names}
 
@@ -166,7 +177,7 @@ class PrefflowSimRobot(Robot):
         if cfg.results_file or cfg.stop_after_episodes:
             self.results = EpisodeResults(cfg.results_file, cfg.stop_after_episodes,
                                           {"task": cfg.task, "split": cfg.split, "seeds": cfg.seeds,
-                                           "sim_id": cfg.sim_id})
+                                           "sim_id": cfg.sim_id}, append=cfg.results_append)
             session.add_observer(self.results)
         logger.info("%s connected: task %s, split %s, %d px, cameras %s, seeds from %d", self, cfg.task, cfg.split,
                     cfg.image_size, list(cfg.camera_names), base)
@@ -189,6 +200,11 @@ class PrefflowSimRobot(Robot):
     def get_observation(self) -> dict:
         session = self._require()
         session.begin_tick()
+        episode = session.episode
+        if self.config.seed_policy_noise and episode.index != self._noise_seeded_for:
+            # here, not at the reset: the policy's next draw follows this observation, whatever it drew before
+            seed_policy_noise(episode.seed)
+            self._noise_seeded_for = episode.index
         obs = session.observation
         state = np.asarray(obs["agent_pos"], dtype=np.float32)
         out = {key: float(state[i]) for i, key in enumerate(STATE_KEYS)}
