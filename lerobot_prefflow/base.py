@@ -256,9 +256,16 @@ def load_frozen_base(resolved: ResolvedBase, device: str | torch.device | None =
     if device is not None:
         config.device = str(device)
     policy_cls = get_policy_class(config.type)
-    # pi05 prints progress and swallows load failures; we check the result ourselves below.
+    # pi05's OpenPI loader prints progress and swallows load failures (a random model); we check the result below.
     logging.getLogger(__name__).info("loading frozen base %s from %s", config.type, resolved.path)
-    policy = policy_cls.from_pretrained(resolved.path, config=config, strict=True)
+    try:
+        policy = policy_cls.from_pretrained(resolved.path, config=config, strict=True)
+    except RuntimeError as err:  # LeRobot's strict native loader (pi05_small, pi0_small): keys that do not match
+        summary = str(err).splitlines()[0][:300]
+        raise BaseResolutionError(
+            f"The base's weights in {resolved.path / BASE_WEIGHTS} do not match its config ({config.type}): {summary} "
+            "Refusing to run a randomly initialised base; check that the checkpoint is complete and matches its "
+            "config.json.") from err
     _verify_loaded(policy, resolved.path / BASE_WEIGHTS)
     policy.requires_grad_(False)
     policy.eval()

@@ -134,6 +134,9 @@ class PI05SmallPolicy(PI05Policy):
     config_class = PI05SmallConfig
     name = "pi05_small"
     model_class = SmallPI05Pytorch
+    # Our checkpoints are LeRobot state dicts saved by `save_pretrained`, not OpenPI conversions: LeRobot's strict
+    # native loader (no OpenPI key remapping, no banner on stdout, no random model when loading fails).
+    use_native_pretrained_loader = True
 
     def _preprocess_images(self, batch: dict[str, torch.Tensor]) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
         """pi05's preprocessing, then (training only) camera dropout: drop every camera of a sample at once."""
