@@ -9,11 +9,14 @@ Several processes (`accelerate launch [--cpu] --num_processes N -m lerobot_preff
 each sample the robot chunks of a shard of the takeover episodes; the main process then writes the one output
 dataset. Each finished episode is kept in a work folder next to the output (`.<name>.prefflow-work`, see
 `work.py`), so `--resume` after a kill skips it; the output folder itself only appears, complete, at the very end.
-See docs/pairs.md.
+A lock beside it (`.<name>.prefflow-lock`) makes a second converter on the same output refuse. Damaged input
+(unreadable files, NaN/inf, a flag that is not 0/1, empty episodes, undecodable videos) is refused before the base
+is loaded (`sources.py`). See docs/pairs.md and docs/reliability.md.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import shutil
@@ -28,7 +31,7 @@ from .plan import make_plan
 from .segments import find_cuts
 from .sources import Source
 from .windows import format_histogram
-from .work import WORK_FORMAT, open_work_folder, sample_units
+from .work import WORK_FORMAT, open_work_folder, output_lock, sample_units
 from .writer import use_videos_for, write_output
 
 logger = logging.getLogger("prefflow-pairs")
@@ -89,7 +92,12 @@ def run(cfg: PairsConfig) -> dict:
     validate_args(cfg)
     dist = Distributed()
     root, work = output_paths(cfg)
+    # One converter per output: the main process holds `.<name>.prefflow-lock` from here to the end.
+    with output_lock(root) if dist.is_main else contextlib.nullcontext():
+        return _convert(cfg, dist, root, work)
 
+
+def _convert(cfg: PairsConfig, dist: Distributed, root: Path, work: Path) -> dict:
     takeovers = Source(cfg.takeovers, "takeover", cfg.takeovers.intervention_key, needs_flag=True,
                        read_states=cfg.takeovers.max_state_step is not None)
     demos = Source(cfg.demos, "demo") if cfg.demos.repo_id else None
@@ -113,6 +121,12 @@ def run(cfg: PairsConfig) -> dict:
             f"{format_histogram(plan.stats['segment_lengths'], span)}\n"
             "Lower `--scored_steps` (and train with the same `--policy.scored_steps`) or record longer takeovers."
         )
+
+    # The first and last frame each episode contributes, decoded before the base is loaded: a missing or damaged
+    # camera file stops the run here, naming episode, frame and file (values, flags and files were checked on open).
+    takeovers.probe({u.episode: u.starts for u in plan.units})
+    if demos is not None:
+        demos.probe(plan.anchors)
 
     from .robot_chunks import RobotChunkSampler, base_fps, check_base_compatible, describe_base
 

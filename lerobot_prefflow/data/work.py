@@ -7,13 +7,16 @@ episode (`units/<unit>.npz`). Every file is written atomically, so a kill leaves
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import hashlib
 import json
 import os
 import shutil
 import signal
+import socket
 import time
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -26,6 +29,47 @@ from .windows import chunk_at, pair_seed
 
 WORK_FORMAT = 1
 KILL_AFTER_ENV = "PREFFLOW_PAIRS_KILL_AFTER_UNITS"  # test hook: SIGKILL this process after N finished episodes
+
+
+def lock_path(root: Path) -> Path:
+    return root.parent / f".{root.name}.prefflow-lock"
+
+
+@contextlib.contextmanager
+def output_lock(root: Path) -> Iterator[Path]:
+    """Hold an exclusive `flock` on `.<name>.prefflow-lock` beside the output for the whole conversion, so that a
+    second converter on the same output refuses instead of sharing its work folder. The kernel drops the lock when
+    its process dies (a killed run never leaves a stale lock); the file is removed when the holder finishes. flock
+    locks are per host: two machines writing one network folder are not kept apart."""
+    path = lock_path(root)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    while True:
+        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = os.read(fd, 200).decode(errors="replace").strip()
+            os.close(fd)
+            raise PairsError(
+                f"Another prefflow-pairs ({holder or 'pid unknown'}) is converting into {root}: it holds the lock "
+                f"{path}. Wait for it to finish, or stop it and continue its work with `--resume=true`; to convert "
+                "anyway, choose another `--output.root`."
+            ) from None
+        try:  # the holder before us may have removed the file between our open and our lock: lock the new one
+            same = os.fstat(fd).st_ino == os.stat(path).st_ino
+        except FileNotFoundError:
+            same = False
+        if same:
+            break
+        os.close(fd)
+    try:
+        os.ftruncate(fd, 0)
+        os.write(fd, f"pid {os.getpid()} on {socket.gethostname()}\n".encode())
+        yield path
+    finally:
+        with contextlib.suppress(OSError):
+            path.unlink()
+        os.close(fd)
 
 
 def plan_fingerprint(plan_record: dict) -> str:
