@@ -229,6 +229,8 @@ class PrefflowPolicy(PrefflowHubMixin, PreTrainedPolicy):
 
     def reset(self):
         self._action_queue = deque(maxlen=self.config.n_action_steps)
+        self.non_finite_steps_this_episode = 0  # (sample, flow step) pairs left unguided since the last reset
+        self._warned_non_finite = False
 
     # ---------------------------------------------------------------------------------- real-time chunking
     def supports_rtc(self) -> bool:
@@ -431,8 +433,11 @@ class PrefflowPolicy(PrefflowHubMixin, PreTrainedPolicy):
                                         else None)
             if self._guidance_log is not None:
                 self._guidance_log.append(self.last_guidance_stats)
-            if self.last_guidance_stats.non_finite_steps:
-                logger.warning("prefflow: %d flow steps had a non-finite ∇F and were left unguided.",
+            self.non_finite_steps_this_episode += self.last_guidance_stats.non_finite_steps
+            if self.last_guidance_stats.non_finite_steps and not self._warned_non_finite:
+                self._warned_non_finite = True  # once per episode (reset); the count goes on
+                logger.warning("prefflow: %d flow steps had a non-finite ∇F and followed the base's own velocity; "
+                               "warned once per episode, counted in `non_finite_steps_this_episode`.",
                                self.last_guidance_stats.non_finite_steps)
         return offset_actions(chunk[:, :, : self.backbone.action_dim], cfg.action_offset, cfg.action_offset_scale)
 
