@@ -48,10 +48,6 @@ class ResolvedBase:
     revision: str | None
     commit: str | None = None  # the Hub commit the snapshot came from (None for a local folder)
 
-    @property
-    def is_hub(self) -> bool:
-        return self.commit is not None
-
 
 def hub_offline() -> bool:
     from huggingface_hub import constants

@@ -89,6 +89,35 @@ def test_imports_point_one_way():
     assert import_cycles() == []
 
 
+# Layers, lowest first: a module imports only from its own layer or below (the package's __init__, which
+# registers everything with LeRobot, is exempt). `controls` (the Table IV controls) still shares the policy's layer,
+# since the policy applies them; the house's third pass moves it out of the product.
+LAYERS = [
+    {"atomic", "extras", "package_data", "losses", "guidance_schedule"},
+    {"backbones", "metrics", "scoring", "scorer", "feature_cache"},
+    {"base", "guidance"},
+    {"data", "hub"},
+    {"policies", "controls"},
+    {"sim"},
+    {"experiments"},
+    {"scripts"},
+]
+
+
+def layer_of(name: str) -> int:
+    group = name.split(".")[1]
+    return next(i for i, layer in enumerate(LAYERS) if group in layer)
+
+
+def test_imports_run_down_the_layers():
+    mods = modules()
+    upward = sorted(f"{name} -> {target}" for name, path in mods.items() if name != "lerobot_prefflow"
+                    for target in imports_of(name, path, set(mods)) if target != "lerobot_prefflow"
+                    and layer_of(target) > layer_of(name))
+    assert upward == []
+    assert {g for layer in LAYERS for g in layer} >= {n.split(".")[1] for n in mods if n != "lerobot_prefflow"}
+
+
 def test_the_checker_sees_function_local_imports(tmp_path):
     mods = {"lerobot_prefflow.a", "lerobot_prefflow.b"}
     (tmp_path / "a.py").write_text("def f():\n    from .b import g\n")

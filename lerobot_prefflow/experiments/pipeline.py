@@ -20,7 +20,7 @@ import subprocess
 import sys
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass
+from dataclasses import asdict
 from pathlib import Path
 
 from lerobot_prefflow.package_data import config_file
@@ -88,14 +88,6 @@ def lerobot_train(out: Path, dataset_root: Path, steps: int, batch: int, policy_
     _run(cmd, out / f"{log_name}.log",
          {"OMP_NUM_THREADS": str(threads), "MKL_NUM_THREADS": str(threads)} if threads else None)
     return out / "train" / "checkpoints" / "last" / "pretrained_model"
-
-
-@dataclass
-class TaskArtifacts:
-    demos: StageResult
-    base: StageResult
-    takeovers: StageResult
-    pairs: StageResult
 
 
 class Benchmark:

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import contextlib
 import shutil
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -76,7 +76,7 @@ def atomic_dataset(root: str | Path, repo_id: str, features: dict, fps: int = 30
         try:
             ds.finalize()
             if ok:
-                write_global_quantiles(tmp)  # LeRobot 0.6.1 averages per-episode quantiles; see data/stats.py
+                write_global_quantiles(tmp)  # LeRobot merges per-episode quantiles; see data/stats.py
         except Exception:  # noqa: BLE001 - finalize after a failure is best effort
             if ok:
                 raise
@@ -211,20 +211,3 @@ def expert_video(task: str, seed: int, out: str | Path, split: str = "demo", ima
     images = [tile(obs["pixels"]) for obs, _ in frames] + [tile(last)] * hold_frames
     save_video(images, out)
     return {**result, "out": str(out), "frames": len(images)}
-
-
-def episode_video_callback(path_fn: Callable[[int], Path]):
-    """A helper for recorders: returns (on_frame, flush) that buffer tiled frames and write one mp4 per episode."""
-    buf: list[np.ndarray] = []
-
-    def on_frame(pixels: dict) -> None:
-        buf.append(tile(pixels))
-
-    def flush(episode_index: int) -> Path | None:
-        if not buf:
-            return None
-        p = save_video(buf, path_fn(episode_index))
-        buf.clear()
-        return p
-
-    return on_frame, flush

@@ -38,7 +38,7 @@ import logging
 import threading
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Protocol
+from typing import Protocol
 
 import numpy as np
 
@@ -215,7 +215,3 @@ def release_session(sim_id: str) -> None:
         session = _REGISTRY.get(sim_id)
         if session is not None and not session.attached and not session._observers:
             del _REGISTRY[sim_id]
-
-
-def _debug_state() -> dict[str, Any]:  # for tests
-    return {k: (v.attached, len(v._observers)) for k, v in _REGISTRY.items()}

@@ -67,10 +67,6 @@ class SmallTowers:
                 f"({self.vision_patch_size})."
             )
 
-    @property
-    def image_tokens_per_camera(self) -> int:
-        return (self.image_resolution[0] // self.vision_patch_size) ** 2
-
 
 @PreTrainedConfig.register_subclass("pi05_small")
 @dataclass

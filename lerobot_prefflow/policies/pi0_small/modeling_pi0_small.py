@@ -6,7 +6,6 @@ the loss and the checkpoint format are pi0's own. tests/test_pi0_small_upstream.
 """
 
 import torch
-from torch import nn
 
 from lerobot.policies.pi0.modeling_pi0 import PI0Policy, PI0Pytorch
 from lerobot.policies.pretrained import PreTrainedPolicy
