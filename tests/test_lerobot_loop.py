@@ -10,6 +10,7 @@ corrections-only, under the keyboard driver's pseudo-terminal) → `prefflow-pai
 from __future__ import annotations
 
 import json
+import logging
 import os
 import subprocess
 import sys
@@ -186,6 +187,19 @@ def test_the_robot_never_resets_during_a_correction(devices):
     assert [c["frames"] for c in human.corrections] == [10] and human.corrections[0]["reason"] == "external"
     robot.get_observation()  # released: the next tick starts the next episode
     assert robot.session.episode.index == 1 and robot.session.episode.seed == 100_001
+    tally = robot.session.tally
+    assert (tally.episodes, tally.successes, tally.takeovers, tally.takeover_frames) == (1, 0, 1, 10)
+
+
+def test_the_robot_ends_with_one_summary_line(devices, caplog):
+    robot, teleop = devices({"episode_length": 5, "hold_steps": 1, "seeds": "evaluation"}, {"mode": "demo"})
+    for _ in range(13):  # two episodes of 5 steps + 1 held, then one step of the third
+        robot.get_observation()
+        robot.send_action(teleop.get_action())
+    with caplog.at_level(logging.INFO, logger="lerobot_prefflow.sim.robot"):
+        robot.disconnect()
+    lines = [r.getMessage() for r in caplog.records if "takeover frames" in r.getMessage()]
+    assert len(lines) == 1 and lines[0].endswith(": 2 episodes, 0 successes, 0 takeovers, 0 takeover frames")
 
 
 def test_the_robot_writes_one_result_line_per_finished_episode(devices, tmp_path):

@@ -223,6 +223,8 @@ class ScriptedHuman:
         self.gate.observe(state)
         if self.phase == "handing_back" and self._left_correcting():
             self._end_correction(ep, steps)
+            session.tally.takeovers += 1
+            session.tally.takeover_frames += self.corrections[-1]["frames"]
         if self.phase in ("correcting", "pausing", "paused", "resuming") and not self._asked:
             self._unasked_steps += 1  # the follower's slide, or a look-again pause
         if self.phase in ("pausing", "paused", "resuming") and ep.finished:

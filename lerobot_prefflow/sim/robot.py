@@ -187,6 +187,7 @@ class PrefflowSimRobot(Robot):
             raise DeviceNotConnectedError(f"{self} is not connected")
         if getattr(self, "results", None) is not None:
             self.session.remove_observer(self.results)
+        logger.info(self.session.tally.line(self.config.sim_id))  # what the command did, in one line
         self.session.detach()
         release_session(self.config.sim_id)
         self.session = None

@@ -58,6 +58,20 @@ class SessionObserver(Protocol):
 
 
 @dataclass
+class SessionTally:
+    """What a session did, for the one line a command prints at its end (`PrefflowSimRobot.disconnect`)."""
+
+    episodes: int = 0  # finished episodes
+    successes: int = 0
+    takeovers: int = 0  # finished corrections of the scripted human
+    takeover_frames: int = 0  # the frames it answered during them (what DAgger records as intervention)
+
+    def line(self, sim_id: str) -> str:
+        return (f"prefflow_sim[{sim_id}]: {self.episodes} episodes, {self.successes} successes, "
+                f"{self.takeovers} takeovers, {self.takeover_frames} takeover frames")
+
+
+@dataclass
 class EpisodeState:
     """The robot's current episode. ``steps`` = control steps since its reset."""
 
@@ -82,6 +96,7 @@ class SimSession:
         self._seed_for: Callable[[int], int] = lambda i: i
         self._observers: list[SessionObserver] = []
         self._obs: dict | None = None
+        self.tally = SessionTally()
         self._lock = threading.RLock()
 
     # ----------------------------------------------------------------- wiring
@@ -177,6 +192,8 @@ class SimSession:
             if not ep.finished and (terminated or ep.steps >= self.episode_length):
                 ep.finished, ep.success, ep.finished_at = True, bool(info["is_success"]), ep.steps
                 just_finished = True
+                self.tally.episodes += 1
+                self.tally.successes += int(ep.success)
                 logger.info("prefflow_sim[%s]: episode %d (seed %d) finished after %d steps: %s", self.sim_id,
                             ep.index, ep.seed, ep.steps, "success" if ep.success else "time limit")
             for o in list(self._observers):
