@@ -43,24 +43,18 @@ class PrefflowHubMixin:
         )
 
     def _stage_and_upload(self, repo_id: str, *, token=None, private=None, branch=None, create_pr=None,
-                          commit_message=None, state_dict=None, cfg=None, dataset_meta=None, metrics=None,
-                          dataset_repo_id=None):
+                          commit_message=None, metrics=None, dataset_repo_id=None):
         with TemporaryDirectory(ignore_cleanup_errors=True) as tmp:
             staged = Path(tmp) / "scorer"
-            if state_dict is not None:
-                self.save_pretrained(staged, state_dict=state_dict)
-            else:
-                self.save_pretrained(staged)
-            if cfg is not None:
-                cfg.save_pretrained(staged)  # train_config.json, as LeRobot uploads it
+            self.save_pretrained(staged)
             pinned = finalize_staged(staged)
             config = self.config
             card_config = copy.copy(config)  # the card shows the pinned base revision that was uploaded
             card_config.base_revision = pinned.get("base_revision")
             original, self.config = self.config, card_config
             try:
-                card = self.generate_model_card(dataset_repo_id, self.name, config.license, config.tags, cfg=cfg,
-                                                dataset_meta=dataset_meta, metrics=metrics,
+                card = self.generate_model_card(dataset_repo_id, self.name, config.license, config.tags,
+                                                metrics=metrics,
                                                 scorer_file=staged / BASE_WEIGHTS, repo_id=repo_id)
             finally:
                 self.config = original
