@@ -155,7 +155,7 @@ def test_demo_ticks_are_the_sims_expert_demo_and_the_robot_resets_itself(devices
 
     env = PrefFlowInsertionEnv("usb", "demo", IMG, observation_type="agent_pos")
     expected = []
-    ref = run_expert_episode(env, seed=0, on_step=lambda o, a, i: expected.append((o["agent_pos"][:7], a)))
+    ref = run_expert_episode(env, seed=0, on_step=lambda o, a, i: expected.append((o["agent_pos"], a)))
     env.close()
     assert ref["success"]
 
@@ -321,7 +321,7 @@ def test_lerobot_record_writes_the_sims_expert_demos(demos):
     for seed, ep in enumerate(eps):
         env = PrefFlowInsertionEnv("usb", "demo", IMG, observation_type="agent_pos")
         expected = []
-        ref = run_expert_episode(env, seed=seed, on_step=lambda o, a, i, e=expected: e.append((o["agent_pos"][:7], a)))
+        ref = run_expert_episode(env, seed=seed, on_step=lambda o, a, i, e=expected: e.append((o["agent_pos"], a)))
         env.close()
         n = ref["steps"]
         # The human's hands wait for recording to begin: a few still frames at the start (the start pose), then

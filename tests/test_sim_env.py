@@ -36,7 +36,7 @@ def test_observation_action_info_contract():
         assert set(obs["pixels"]) == {"wrist", "front", "side"}
         for img in obs["pixels"].values():
             assert img.shape == (64, 64, 3) and img.dtype == np.uint8
-        assert obs["agent_pos"].shape == (10,) and obs["agent_pos"].dtype == np.float32
+        assert obs["agent_pos"].shape == (7,) and obs["agent_pos"].dtype == np.float32
         assert INFO_KEYS <= set(info) and info["is_success"] is False
         assert env.action_space.shape == (4,)
         assert env._max_episode_steps == sim.DEFAULT_EPISODE_LENGTH
@@ -264,7 +264,7 @@ def test_env_config_features_and_vector_env():
     cfg = PrefFlowInsertionEnvConfig(task="ethernet", episode_length=20, split="deploy")
     assert cfg.type == "prefflow_insertion" and cfg.gym_id == "lerobot_prefflow/ethernet"
     pf = env_to_policy_features(cfg)
-    assert pf["observation.state"].shape == (10,) and pf["action"].shape == (4,)
+    assert pf["observation.state"].shape == (7,) and pf["action"].shape == (4,)
     assert {k: v.shape for k, v in pf.items() if k.startswith("observation.images")} == {
         f"observation.images.{c}": (3, 64, 64) for c in ("wrist", "front", "side")
     }
@@ -274,7 +274,7 @@ def test_env_config_features_and_vector_env():
         assert vec.call("_max_episode_steps") == (20, 20)
         assert list(vec.call("task_description")) == ["insert the ethernet cable into the port"] * 2
         assert obs["observation.images.front"].shape == (2, 64, 64, 3)
-        assert obs["observation.state"].shape == (2, 10)
+        assert obs["observation.state"].shape == (2, 7)
         state = next(f for f in vec.descriptor.features if f.name == "observation.state")
         assert state.names == STATE_NAMES and vec.descriptor.action_feature.names == ACTION_NAMES
         assert vec.descriptor.control_mode == "position"

@@ -54,7 +54,7 @@ def tiny_act(tmp_path_factory) -> Path:
     from lerobot.policies.act.configuration_act import ACTConfig
     from lerobot.policies.act.modeling_act import ACTPolicy
 
-    inp = {"observation.state": PolicyFeature(FeatureType.STATE, (10,))}
+    inp = {"observation.state": PolicyFeature(FeatureType.STATE, (7,))}
     for c in CAMS:
         inp[f"observation.images.{c}"] = PolicyFeature(FeatureType.VISUAL, (3, 64, 64))
     cfg = ACTConfig(
@@ -65,7 +65,7 @@ def tiny_act(tmp_path_factory) -> Path:
     torch.manual_seed(0)
     policy = ACTPolicy(cfg)
     stats = {
-        "observation.state": {"mean": torch.zeros(10), "std": torch.full((10,), 0.05)},
+        "observation.state": {"mean": torch.zeros(7), "std": torch.full((7,), 0.05)},
         # Centred 5 cm off the board centre, so the random policy drifts away from the port and needs takeovers.
         "action": {"mean": torch.tensor([0.05, 0.05, 0.03, 0.0]), "std": torch.tensor([0.02, 0.02, 0.03, 0.1])},
     }
@@ -87,7 +87,7 @@ def test_demos_cli_writes_a_valid_dataset_and_refuses_to_overwrite(tmp_path, cap
     ds = _load(root)
     assert ds.meta.total_episodes == 2
     assert set(ds.meta.video_keys) == {f"observation.images.{c}" for c in CAMS}
-    assert tuple(ds.meta.features["observation.state"]["shape"]) == (10,)
+    assert tuple(ds.meta.features["observation.state"]["shape"]) == (7,)
     from lerobot_prefflow.data.stats import global_quantiles
 
     exact = global_quantiles(root, ["observation.state", "action"])  # not LeRobot's averaged per-episode ones

@@ -39,6 +39,23 @@ def _git_commit() -> dict:
             "git_dirty": bool(git("status", "--porcelain", "--", ".", ":!shipped_bases"))}
 
 
+def _without_paths(argv: list[str]) -> list[str]:
+    """The command's arguments with this machine's paths replaced by what they stand for (provenance is shared)."""
+    out, placeholder = [], {"--workdir": "<workdir>", "--root": "<root>"}
+    skip = False
+    for arg in argv:
+        if skip:
+            skip = False
+            continue
+        flag = arg.split("=", 1)[0]
+        if flag in placeholder:
+            out.append(f"{flag}={placeholder[flag]}")
+            skip = "=" not in arg  # `--workdir DIR`: drop DIR too
+        else:
+            out.append(arg)
+    return out
+
+
 class CachedStagesOnly(Benchmark):
     """A benchmark that reads finished stages and refuses to build any (nor to touch a run's `.partial` folders)."""
 
@@ -76,9 +93,9 @@ def ship(preset: Preset, task: str, workdir: Path, root: Path = SHIPPED_ROOT, ar
             shutil.copy(path, tmp / path.name)
     record = {
         "task": task,
-        "command": f"prefflow-bench --preset={preset_name} --tasks={task} --stage=base --workdir={workdir}",
+        "command": f"prefflow-bench --preset={preset_name} --tasks={task} --stage=base --workdir=<workdir>",
         "ship_command": "python -m lerobot_prefflow.experiments.ship_base "
-                        + " ".join(shlex.quote(a) for a in (argv if argv is not None else sys.argv[1:])),
+                        + " ".join(shlex.quote(a) for a in _without_paths(argv if argv is not None else sys.argv[1:])),
         **commit, "sim_version": SIM_VERSION, "preset": preset_name, "seed": preset.training_seeds[0],
         "base_config": json.loads(BASE_CONFIG.read_text()),
         "training": {"steps": preset.base_steps, "batch_size": preset.base_batch,

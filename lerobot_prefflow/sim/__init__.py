@@ -20,9 +20,12 @@ DEFAULT_EPISODE_LENGTH = 300  # 10 s at 30 Hz
 # 2: the port-detector estimate joined the state (13 dims) and datasets carry exact global quantiles.
 # 3: actions and the tip state are in the detector's port frame (10 dims again); episodes start over the port
 #    (±5 mm, 15-25 mm up); the deploy split changes only the detector; takeover corrections stay local.
-#    Sim v4 added the multi-cell splits `demo_cells` / `deploy_cells` under new names and left `demo` and `deploy`
-#    as they were, so the version stays 3 and their cached stages stay valid.
-SIM_VERSION = 3
+#    The multi-cell splits `demo_cells` / `deploy_cells` came later under new names and left `demo` and `deploy`
+#    as they were, so the version stayed 3.
+# 4: one observation schema: the state is the simulated robot's 7 values (tip pose and velocity, named
+#    `x.pos` ... `z.vel`); the wrist force left the observation (lerobot-rollout cannot pass it), so one base serves
+#    prefflow-bench, lerobot-eval and lerobot-rollout.
+SIM_VERSION = 4
 
 
 def gym_id(task: str) -> str:

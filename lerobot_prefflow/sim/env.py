@@ -5,10 +5,10 @@ The cell's controller is registered to its port detector (a fixed camera's estim
 frame (:func:`~lerobot_prefflow.sim.tasks.world_to_frame`), so "tip at the frame origin, yaw 0" is where the
 detector says the seated pose is, and a biased detector moves every policy's targets with it.
 
-Observation: ``{"pixels": {"wrist", "front", "side"}: (H, W, 3) uint8, "agent_pos": (10,) float32}`` where
-``agent_pos = [tip x, y, z, yaw, tip vx, vy, vz, wrist fx, fy, fz]``: tip pose, velocity and force in the detector
-frame (metres, rad, m/s, newtons; the force is the contact load carried by the wrist, so pressing down on the board
-gives fz > 0). The estimate itself is not in the state: in this frame it only identifies the episode, and a small
+Observation: ``{"pixels": {"wrist", "front", "side"}: (H, W, 3) uint8, "agent_pos": (7,) float32}`` where
+``agent_pos = [tip x, y, z, yaw, tip vx, vy, vz]`` (``tasks.STATE_NAMES``): tip pose and velocity in the detector
+frame (metres, rad, m/s), exactly the simulated robot's observation (sim v4). The wrist force (the contact load
+carried by the wrist, fz > 0 when pressing down) is privileged: ``state()["wrist_force"]``, not observed. The estimate itself is not in the state: in this frame it only identifies the episode, and a small
 base trained on 50 demos memorised episodes by it instead of reading its own pose (docs/results.md §2c).
 Action: ``[x, y, z, yaw]``, an absolute target for the peg tip in the detector frame. The env limits the change
 per step to ``MAX_STEP_POS`` (x, y) / ``MAX_STEP_Z`` / ``MAX_STEP_YAW`` relative to the previous target and clips to
@@ -241,8 +241,7 @@ class PrefFlowInsertionEnv(gym.Env):
     def _obs(self) -> dict:
         frame = self.port_estimate
         vel = rotate_into_frame(self.data.qvel[:3], frame)
-        force = rotate_into_frame(self.wrist_force(), frame)
-        state = np.concatenate([self.to_action(self.data.qpos[:4]), vel, force]).astype(np.float32)
+        state = np.concatenate([self.to_action(self.data.qpos[:4]), vel]).astype(np.float32)
         obs = {"agent_pos": state}
         if self.observation_type == "pixels_agent_pos":
             obs["pixels"] = {c: self.render_camera(c) for c in self.cameras}

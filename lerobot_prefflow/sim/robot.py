@@ -4,14 +4,14 @@ Features (named so that ``lerobot-rollout`` keeps all of them; its ``build_rollo
 tuples and ``float`` features whose names end in ``.pos`` / ``.vel``, ``lerobot/rollout/context.py``):
 
 - observation: ``x.pos y.pos z.pos yaw.pos`` (peg-tip pose, m / rad) and ``x.vel y.vel z.vel`` (tip velocity,
-  m/s), all in the port detector's frame like the env's ``agent_pos[:7]``, plus one ``(H, W, 3)`` uint8 image per
-  camera (``wrist``, ``front``, ``side`` → ``observation.images.<name>`` in a dataset). LeRobot groups the
-  scalars, in this order, into a 7-dim ``observation.state``.
+  m/s), all in the port detector's frame, exactly the env's ``agent_pos`` (``tasks.STATE_NAMES``), plus one
+  ``(H, W, 3)`` uint8 image per camera (``wrist``, ``front``, ``side`` → ``observation.images.<name>`` in a
+  dataset). LeRobot groups the scalars, in this order, into a 7-dim ``observation.state``.
 - action: ``x.pos y.pos z.pos yaw.pos``, the absolute tip target in the detector frame (the env's action).
-- The env's wrist force (``agent_pos[7:]``) is **not** exposed: no name for a force ends in ``.pos``/``.vel``
-  honestly, and a feature that ``lerobot-record`` keeps but ``lerobot-rollout`` drops would give demos a 10-dim
-  state and takeovers a 7-dim one, which no base can read both of. So datasets recorded through LeRobot have a
-  7-dim state, the ``prefflow-sim`` ones a 10-dim state; a base trained on one cannot be deployed on the other.
+- One schema (sim v4): datasets recorded here, by ``prefflow-sim demos`` and by ``lerobot-eval
+  --env.type=prefflow_insertion`` have the same state and action, so one base serves all three. The wrist force is
+  in neither: no name for a force ends in ``.pos``/``.vel`` honestly, and a feature that ``lerobot-record`` keeps
+  but ``lerobot-rollout`` drops would give demos and takeovers different states.
 
 Contract:
 
@@ -57,11 +57,12 @@ from lerobot.utils.errors import DeviceAlreadyConnectedError, DeviceNotConnected
 from lerobot_prefflow.sim.config_robot import PrefflowSimRobotConfig
 from lerobot_prefflow.sim.seeds import SEED_BASES
 from lerobot_prefflow.sim.session import SimSession, get_session, release_session
+from lerobot_prefflow.sim.tasks import ACTION_NAMES, STATE_NAMES
 
 logger = logging.getLogger(__name__)
 
-STATE_KEYS = ("x.pos", "y.pos", "z.pos", "yaw.pos", "x.vel", "y.vel", "z.vel")  # = agent_pos[:7]
-ACTION_KEYS = ("x.pos", "y.pos", "z.pos", "yaw.pos")
+STATE_KEYS = STATE_NAMES  # = the env's agent_pos, by name (the simulation's one schema)
+ACTION_KEYS = ACTION_NAMES
 
 
 class EpisodeResults:

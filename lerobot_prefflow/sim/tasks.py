@@ -20,10 +20,14 @@ import numpy as np
 
 TASKS = ("ethernet", "usb", "sata", "charger")
 SPLITS = ("demo", "deploy", "demo_cells", "deploy_cells")
-# The env's state vector (``agent_pos`` / ``observation.state``) and action, by name, all in the port detector's
-# frame (see :func:`world_to_frame`).
-STATE_NAMES = ("x", "y", "z", "yaw", "vx", "vy", "vz", "fx", "fy", "fz")
-ACTION_NAMES = ("x", "y", "z", "yaw")
+# The one observation schema of the simulation: the env's state vector (``agent_pos`` / ``observation.state``) and
+# action, by name, all in the port detector's frame (see :func:`world_to_frame`). The names are the simulated
+# robot's LeRobot features (``--robot.type=prefflow_sim``): ``lerobot-rollout`` keeps only ``.pos`` / ``.vel``
+# scalars, so the env exposes exactly what the robot can pass, and one base serves prefflow-bench, lerobot-eval and
+# lerobot-rollout. The wrist force stays privileged (``info``/``state()``, read by the takeover gate): no LeRobot
+# robot feature could carry it honestly (sim v4; see sim/README.md).
+STATE_NAMES = ("x.pos", "y.pos", "z.pos", "yaw.pos", "x.vel", "y.vel", "z.vel")
+ACTION_NAMES = ("x.pos", "y.pos", "z.pos", "yaw.pos")
 
 
 @dataclass(frozen=True)
