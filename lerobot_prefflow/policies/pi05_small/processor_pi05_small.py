@@ -22,6 +22,7 @@ from lerobot.processor import (
     make_policy_processor_pipelines,
 )
 
+from ..feature_check import FeatureCheckProcessorStep
 from .configuration_pi05_small import PI05SmallConfig
 from .tokenizer import build_prompt_tokenizer, tag_state_bins
 
@@ -66,6 +67,7 @@ def make_pi05_small_pre_post_processors(
     steps = make_default_policy_processor_steps(config, dataset_stats)
     input_steps: list[ProcessorStep] = [
         steps.rename_observations,
+        FeatureCheckProcessorStep.from_features(config.input_features),  # a state of another schema: a clear error
         steps.add_batch_dim,
         relative_step,
         steps.normalize,  # must precede the state discretisation, which expects states in [-1, 1]

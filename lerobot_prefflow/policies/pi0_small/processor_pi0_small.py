@@ -8,6 +8,7 @@ from lerobot.processor import (
     make_policy_processor_pipelines,
 )
 
+from ..feature_check import FeatureCheckProcessorStep
 from ..pi05_small.processor_pi05_small import (
     LocalPromptTokenizerProcessorStep,
     absolute_output_steps,
@@ -21,6 +22,7 @@ def make_pi0_small_pre_post_processors(config: PI0SmallConfig, dataset_stats=Non
     steps = make_default_policy_processor_steps(config, dataset_stats)
     input_steps: list[ProcessorStep] = [
         steps.rename_observations,
+        FeatureCheckProcessorStep.from_features(config.input_features),
         steps.add_batch_dim,
         Pi0NewLineProcessor(),
         LocalPromptTokenizerProcessorStep(max_length=config.tokenizer_max_length, padding_side="right",

@@ -34,6 +34,7 @@ from lerobot.utils.constants import ACTION
 
 from ...base import load_base_processors, resolve_base
 from ...data.schema import CHUNK_KEYS
+from ..feature_check import FeatureCheckProcessorStep, insert_feature_check
 from .configuration_prefflow import PrefflowConfig
 
 
@@ -108,6 +109,8 @@ def make_prefflow_pre_post_processors(
             f"The base's preprocessor ({config.base_path}) has no `normalizer_processor` step, so its action "
             "statistics are unknown. Use a base checkpoint saved by lerobot-train."
         )
+    # what the base was trained on, from its normaliser (a real pi05's pipeline has no check of its own)
+    insert_feature_check(pre_steps, FeatureCheckProcessorStep.from_features(base_norm.features))
 
     post_steps: list = []
     for step in base_post.steps:

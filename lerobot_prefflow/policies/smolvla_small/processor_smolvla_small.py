@@ -7,6 +7,8 @@ from dataclasses import dataclass
 from lerobot.policies.smolvla.processor_smolvla import make_smolvla_pre_post_processors
 from lerobot.processor import ProcessorStepRegistry, TokenizerProcessorStep
 
+from ..feature_check import FeatureCheckProcessorStep, insert_feature_check
+
 from .configuration_smolvla_small import SmolVLASmallConfig
 from .local_vlm import build_tokenizer
 
@@ -29,4 +31,5 @@ def make_smolvla_small_pre_post_processors(config: SmolVLASmallConfig, dataset_s
         if type(step) is TokenizerProcessorStep:
             pre.steps[i] = SmolVLASmallTokenizerProcessorStep(max_length=step.max_length, padding=step.padding,
                                                               padding_side=step.padding_side)
+    insert_feature_check(pre.steps, FeatureCheckProcessorStep.from_features(config.input_features))
     return pre, post
