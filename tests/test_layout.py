@@ -93,7 +93,7 @@ def test_imports_point_one_way():
 # registers everything with LeRobot, is exempt). `controls` (the Table IV controls) still shares the policy's layer,
 # since the policy applies them; the house's third pass moves it out of the product.
 LAYERS = [
-    {"atomic", "extras", "package_data", "losses", "guidance_schedule"},
+    {"atomic", "extras", "package_data", "quiet", "losses", "guidance_schedule"},
     {"backbones", "metrics", "scoring", "scorer", "feature_cache"},
     {"base", "guidance"},
     {"data", "hub"},

@@ -285,6 +285,19 @@ def test_the_driver_refuses_commands_it_cannot_drive():
                        "--teleop.link_dir=x"])
 
 
+def test_the_driver_says_how_to_resume_or_remove_an_earlier_runs_dataset(tmp_path):
+    """A failed rollout leaves its dataset folder; LeRobot's rerun would die on a bare FileExistsError."""
+    from lerobot_prefflow.sim.keyboard_driver import check_command
+
+    root = tmp_path / "rollout_usb"
+    (root / "meta").mkdir(parents=True)
+    cmd = ["lerobot-rollout", "--strategy.type=dagger", "--teleop.type=prefflow_scripted", "--teleop.mode=takeover",
+           "--teleop.link_dir=x", f"--dataset.root={root}", "--strategy.smooth_handover=false"]
+    with pytest.raises(SystemExit, match=r"already exists .*--resume=true.*rm -r"):
+        check_command(cmd)
+    assert check_command([*cmd, "--resume=true"])[0] == "dagger"
+
+
 # ----------------------------------------------------------------------------------------------------------------
 # LeRobot's console scripts
 # ----------------------------------------------------------------------------------------------------------------
@@ -341,6 +354,7 @@ def test_lerobot_record_writes_the_sims_expert_demos(demos):
     log = (demos["work"] / "terminal.log").read_text(errors="replace")
     assert "PrefflowScriptedTeleop connected: mode demo" in log and "PrefflowSimRobot connected" in log
     assert "prefflow_sim: MuJoCo not imported before connect()" in log
+    assert "Svt[info]" not in log and "moov atom" not in log  # no encoder banners per video (quiet.py)
 
 
 @pytest.fixture(scope="module")

@@ -250,3 +250,14 @@ def test_lerobot_eval_runs_on_the_env(tiny_act, tmp_path):
     assert overall["n_episodes"] == 2 and overall["pc_success"] == 0.0  # random weights never insert
     assert info["per_task"][0]["metrics"]["successes"] == [False, False]
     assert len(list((out_dir / "videos").rglob("*.mp4"))) == 2
+
+
+def test_prefflow_sim_demos_prints_no_video_encoder_banners(tmp_path):
+    """SVT-AV1's `Svt[info]` banner and FFmpeg's muxer line would print once per camera and episode (quiet.py)."""
+    proc = subprocess.run([sys.executable, "-m", "lerobot_prefflow.scripts.prefflow_sim", "demos", "--task", "usb", "--episodes",
+                           "1", f"--output.root={tmp_path / 'd'}", "--no-progress", "--output.repo_id=local/d"],
+                          capture_output=True, text=True, timeout=300, env={**os.environ, "HF_HUB_OFFLINE": "1"})
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    out = proc.stdout + proc.stderr
+    assert "wrote 1 expert demos" in out
+    assert "Svt[" not in out and "moov atom" not in out, out[-2000:]

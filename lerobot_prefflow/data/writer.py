@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..quiet import quiet_video_encoders
 from .pairs_config import PairsConfig, PairsError
 from .plan import Plan
 from .schema import (
@@ -120,6 +121,8 @@ def write_output(cfg: PairsConfig, takeovers: Source, demos: Source | None, plan
     dest = work / "dataset"
     if dest.exists():
         shutil.rmtree(dest)  # a merge that was interrupted: rebuilt from the per-episode results
+    if use_videos:
+        quiet_video_encoders()
     ds = LeRobotDataset.create(cfg.output.repo_id, takeovers.fps, features, root=dest,
                                robot_type=takeovers.meta.robot_type, use_videos=use_videos)
     total = plan.stats["windows"] + plan.stats["anchors"]

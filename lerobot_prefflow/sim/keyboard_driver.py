@@ -364,6 +364,16 @@ def check_command(cmd: list[str]) -> tuple[str, Path]:
     if not link:
         raise SystemExit("keyboard_driver: add --teleop.link_dir=<folder> to the command: the scripted human "
                          "tells the driver through it when to press keys")
+    root = _arg(cmd, "dataset.root")
+    if root and Path(root).exists() and (_arg(cmd, "resume") or "false").lower() != "true":
+        # LeRobot would stop with a bare FileExistsError after connecting; a failed run leaves its folder behind
+        raise SystemExit(f"keyboard_driver: --dataset.root={root} already exists (an earlier run's dataset, perhaps "
+                         f"one that failed). Add --resume=true to record more episodes into it, or remove it "
+                         f"(rm -r {root}) to start over.")
+    if kind == "dagger" and (_arg(cmd, "strategy.smooth_handover") or "true").lower() != "false":
+        print("keyboard_driver: note: without --strategy.smooth_handover=false DAgger slides the robot to the "
+              "scripted teleoperator for ~1 s, unrecorded, before every correction (the teleoperator is "
+              "non-actuated and needs no slide).", file=sys.stderr)
     return kind, Path(link)
 
 

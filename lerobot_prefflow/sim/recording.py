@@ -15,6 +15,7 @@ import numpy as np
 
 from lerobot_prefflow.atomic import partial_sibling, replace_folder
 from lerobot_prefflow.data.stats import write_global_quantiles
+from lerobot_prefflow.quiet import quiet_video_encoders
 from lerobot_prefflow.sim.tasks import ACTION_NAMES, STATE_NAMES, get_task
 
 CAMERAS = ("wrist", "front", "side")
@@ -66,6 +67,7 @@ def atomic_dataset(root: str | Path, repo_id: str, features: dict, fps: int = 30
     tmp = partial_sibling(root)
     if tmp.exists():
         shutil.rmtree(tmp)
+    quiet_video_encoders()
     ds = LeRobotDataset.create(repo_id=repo_id, fps=fps, features=features, root=tmp, robot_type=robot_type,
                                use_videos=True)
     ok = False

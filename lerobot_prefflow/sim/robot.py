@@ -54,6 +54,7 @@ import torch
 from lerobot.robots.robot import Robot
 from lerobot.utils.errors import DeviceAlreadyConnectedError, DeviceNotConnectedError
 
+from lerobot_prefflow.quiet import quiet_video_encoders
 from lerobot_prefflow.sim.config_robot import PrefflowSimRobotConfig
 from lerobot_prefflow.sim.seeds import SEED_BASES
 from lerobot_prefflow.sim.session import SimSession, get_session, release_session
@@ -166,6 +167,7 @@ class PrefflowSimRobot(Robot):
         except ImportError as err:
             raise ImportError(f"{self}: the simulated robot needs MuJoCo ({err}); install lerobot_policy_prefflow's "
                               "dependencies (`pip install mujoco>=3.3`).") from err
+        quiet_video_encoders()  # LeRobot records this robot's cameras: no encoder banners per episode
         cfg = self.config
         env = PrefFlowInsertionEnv(task=cfg.task, split=cfg.split, image_size=cfg.image_size,
                                    cameras=tuple(cfg.camera_names))
