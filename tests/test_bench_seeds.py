@@ -12,7 +12,8 @@ from lerobot_prefflow.experiments import seeds
 
 def _run(seed: int, prefflow: dict[str, int], frozen: int = 25) -> dict:
     tasks = list(prefflow)
-    cell = lambda k: {"success_rate": k / 50, "successes": k, "episodes": 50}  # noqa: E731
+    cell = lambda k: {"success_rate": k / 50, "successes": k, "episodes": 50,  # noqa: E731
+                      "outcomes": [[300000 + i, i < k] for i in range(50)]}
     return {"preset": {"name": "paper", "training_seeds": [seed], "eval_episodes": 50, "tasks": tasks,
                        "takeover_episodes": 50},
             "tasks": tasks, "chosen_lambda": {t: 0.5 for t in tasks},
@@ -64,3 +65,28 @@ def test_runs_of_different_protocols_or_the_same_seed_are_refused(tmp_path, caps
     with pytest.raises(SystemExit):
         seeds.main([str(tmp_path / "missing.json"), str(tmp_path / "b.json"), f"--out={tmp_path / 'x.md'}"])
     assert "no such results file" in capsys.readouterr().err
+
+
+def test_every_method_is_paired_against_preferenceflow_and_outcomes_are_required(tmp_path, capsys):
+    a, b = _run(0, {"usb": 45, "sata": 40}), _run(1, {"usb": 35, "sata": 50})
+    paired = seeds.combine([a, b])["paired"]
+    frozen = paired["methods"]["frozen"]
+    # frozen succeeds on the first 25 seeds, PreferenceFlow on the first k >= 25: every discordant pair is its
+    assert frozen["mcnemar"]["usb"] == {"method_only": 0, "reference_only": 20 + 10, "pairs": 100,
+                                        "p": pytest.approx(2 * 0.5 ** 30)}
+    assert frozen["vs_reference"]["difference_pp"] == pytest.approx(50.0 - 85.0)
+    lo, hi = frozen["vs_reference"]["ci_pp"]
+    assert lo < -35.0 < hi < 0
+    paths = []
+    for i, run in enumerate((a, b)):
+        paths.append(tmp_path / f"r{i}.json")
+        paths[-1].write_text(json.dumps(run))
+    assert seeds.main([*map(str, paths), f"--out={tmp_path / 's.md'}"]) == 0
+    assert "## Paired against PreferenceFlow" in (tmp_path / "s.md").read_text()
+    del b["methods"]["frozen"]["usb"]["outcomes"]
+    paths[1].write_text(json.dumps(b))
+    with pytest.raises(SystemExit):
+        seeds.main([*map(str, paths), f"--out={tmp_path / 't.md'}"])
+    err = capsys.readouterr().err
+    assert "r1.json: frozen on usb has no per-episode outcomes" in err
+    assert seeds.main([*map(str, paths), f"--out={tmp_path / 't.md'}", "--no-paired"]) == 0

@@ -47,6 +47,8 @@ class Preset:
     # is the best of `constant_scales` on validation seeds.
     controls: bool = False
     constant_scales: tuple[float, ...] = (0.5, 1.0, 2.0)
+    # The seed range (sim/seeds.py) of the reported evaluations; `final` only for the final Table I.
+    eval_seeds: str = "evaluation"
     # Minutes a run from nothing took on 2 CPU cores (the console's ETA); None: unknown.
     expected_minutes: float | None = None
     extra: dict = field(default_factory=dict)

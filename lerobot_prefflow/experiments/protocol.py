@@ -71,9 +71,12 @@ def run_task(bench: Benchmark, task: str, until: str, measure_latency_now: bool 
     m = out["methods"]
 
     def report(key: str, model, overrides: dict | None = None, label: str | None = None) -> dict:
-        res = bench.evaluate(task, model, label or key, "evaluation", n, overrides)
-        m[key] = res.info
-        grad = json.loads((res.path / "result.json").read_text()).get("grad_norm_per_flow_step")
+        res = bench.evaluate(task, model, label or key, p.eval_seeds, n, overrides)
+        result = json.loads((res.path / "result.json").read_text())
+        # every episode's (evaluation seed, success): the paired statistics pair methods episode by episode
+        m[key] = {**res.info, "outcomes": [[int(s), bool(ok)] for s, ok in zip(result["seeds"], result["successes"],
+                                                                                  strict=True)]}
+        grad = result.get("grad_norm_per_flow_step")
         if grad:
             out["grad_norms"].setdefault(key, grad)
         return res.info

@@ -14,6 +14,7 @@ import json
 import sys
 from pathlib import Path
 
+from .paired import compare, outcomes_of
 from .stats import wilson_interval
 
 # (table, row key, label) in the paper's order; rows a run does not have are left out.
@@ -60,8 +61,9 @@ def common_tasks(runs: list[dict]) -> list[str]:
     return [t for t in runs[0]["tasks"] if all(t in run["tasks"] for run in runs)]
 
 
-def combine(runs: list[dict]) -> dict:
-    """method → task → {per_seed: [rates %], pooled: {successes, episodes, rate, ci}}, plus per-seed task means."""
+def combine(runs: list[dict], paired: bool = True, sources: list[str] | None = None) -> dict:
+    """method → task → {per_seed: [rates %], pooled: {successes, episodes, rate, ci}}, plus per-seed task means,
+    and (`paired`) every method against PreferenceFlow episode by episode, which needs per-episode outcomes."""
     check_comparable(runs)
     tasks = common_tasks(runs)
     methods: dict = {}
@@ -83,9 +85,25 @@ def combine(runs: list[dict]) -> dict:
             methods[key] = {"tasks": per_task, "mean_per_seed": seed_means,
                             "mean": sum(seed_means) / len(seed_means)}
     left_out = sorted({t for run in runs for t in run["tasks"]} - set(tasks))
-    return {"seeds": [_seed(r) for r in runs], "tasks": tasks, "tasks_left_out": left_out, "methods": methods,
-            "chosen_lambda": {str(_seed(r)): r.get("chosen_lambda") for r in runs},
-            "data_curve": data_curve(runs, tasks)}
+    combined = {"seeds": [_seed(r) for r in runs], "tasks": tasks, "tasks_left_out": left_out, "methods": methods,
+                "chosen_lambda": {str(_seed(r)): r.get("chosen_lambda") for r in runs},
+                "data_curve": data_curve(runs, tasks)}
+    if paired:
+        combined["paired"] = paired_statistics(runs, list(methods), tasks, sources or [None] * len(runs))
+    return combined
+
+
+def paired_statistics(runs: list[dict], methods: list[str], tasks: list[str], sources: list) -> dict:
+    """Every method against PreferenceFlow, paired episode by episode (experiments/paired.py)."""
+    outcomes = {}
+    for key in methods:
+        outcomes[key] = {}
+        for run, source in zip(runs, sources, strict=True):
+            per_task = outcomes_of(run, key, source or f"seed {_seed(run)}'s results")
+            outcomes[key][_seed(run)] = {t: per_task[t] for t in tasks}
+    if "prefflow" not in outcomes:
+        raise ValueError("the runs have no PreferenceFlow row to compare against")
+    return compare(outcomes, "prefflow", tasks)
 
 
 def data_curve(runs: list[dict], tasks: list[str]) -> dict:
@@ -130,6 +148,7 @@ def to_markdown(combined: dict, sources: list[str]) -> str:
                          + f" → {c['pooled']['rate']:.0f} [{lo:.0f}, {hi:.0f}]")
         md.append(f"| {label} | " + " | ".join(cells) + " | "
                   + " / ".join(f"{m:.1f}" for m in row["mean_per_seed"]) + f" | {row['mean']:.1f} |")
+    md += paired_markdown(combined)
     curve = combined["data_curve"]
     md += ["", "## Data quantity (mean success %)", "", "| takeover episodes | " + " | ".join(map(str, curve["sizes"]))
            + " |", "|" + "---|" * (len(curve["sizes"]) + 1)]
@@ -141,11 +160,39 @@ def to_markdown(combined: dict, sources: list[str]) -> str:
     return "\n".join(md) + "\n"
 
 
+def paired_markdown(combined: dict) -> list[str]:
+    """The paired comparisons against PreferenceFlow: task-mean success, difference, McNemar per task."""
+    stats = combined.get("paired")
+    if not stats:
+        return []
+    tasks = combined["tasks"]
+    labels = {key: label for _, key, label in ROWS}
+    md = ["", "## Paired against PreferenceFlow", "",
+          "Task-mean success with a 95 % bootstrap interval (training seeds, then episodes within each seed and task "
+          "resampled); the paired difference (method − PreferenceFlow, pp) with the same interval; the exact McNemar "
+          "p-value per task over every seed's pairs (method-only / PreferenceFlow-only successes in brackets).", "",
+          "| Method | Mean [95 % CI] | Δ vs PreferenceFlow [95 % CI] | " + " | ".join(f"McNemar {t}" for t in tasks)
+          + " |", "|" + "---|" * (len(tasks) + 3)]
+    for key, row in stats["methods"].items():
+        mean = f"{row['mean']['mean']:.1f} [{row['mean']['ci'][0]:.1f}, {row['mean']['ci'][1]:.1f}]"
+        if "vs_reference" in row:
+            d = row["vs_reference"]
+            delta = f"{d['difference_pp']:+.1f} [{d['ci_pp'][0]:+.1f}, {d['ci_pp'][1]:+.1f}]"
+            tests = [f"p={c['p']:.3g} ({c['method_only']}/{c['reference_only']})"
+                     for c in (row["mcnemar"][t] for t in tasks)]
+        else:
+            delta, tests = "—", ["—"] * len(tasks)
+        md.append(f"| {labels.get(key, key)} | {mean} | {delta} | " + " | ".join(tests) + " |")
+    return md
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m lerobot_prefflow.experiments.seeds", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("results", nargs="+", type=Path, help="results.json of each seed's prefflow-bench run")
     parser.add_argument("--out", type=Path, required=True, help="markdown file to write (a .json goes beside it)")
+    parser.add_argument("--no-paired", action="store_true",
+                        help="skip the paired statistics (for results files written before per-episode outcomes)")
     args = parser.parse_args(argv)
     if len(args.results) < 2:
         parser.error("give the results.json of at least two seeds")
@@ -154,7 +201,7 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"no such results file: {', '.join(missing)} (prefflow-bench writes <docs>/results.json)")
     runs = [json.loads(p.read_text()) for p in args.results]
     try:
-        combined = combine(runs)
+        combined = combine(runs, paired=not args.no_paired, sources=[str(p) for p in args.results])
     except ValueError as err:
         parser.error(str(err))
     args.out.parent.mkdir(parents=True, exist_ok=True)

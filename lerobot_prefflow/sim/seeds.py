@@ -9,7 +9,12 @@ evaluated on an episode whose port pose it saw in its demos or in its takeover d
 | demos       |          0 | `prefflow-sim demos` (expert demonstrations, split=demo)            |
 | takeovers   |    100_000 | `prefflow-sim takeovers` (frozen policy + scripted takeovers)       |
 | validation  |    200_000 | model selection, guidance-weight sweeps                            |
-| evaluation  |    300_000 | final numbers: `lerobot-eval ... --seed=300000`                     |
+| evaluation  |    300_000 | reported numbers: `lerobot-eval ... --seed=300000`                  |
+| final       |    400_000 | Table I at 10 flow steps (`prefflow-bench --preset=table1`) only   |
+
+The evaluation range has scored many settings of this project over its history (every sim version, several
+PreferenceFlow settings at 10 steps), so the final table draws from ``final``, which nothing else touches: no
+preset but the final one evaluates there, and no choice (λ, scale, grid) is made on it.
 
 Each range holds ``SEED_RANGE_SIZE`` seeds. ``--seed-offset`` on the CLI shifts within a range.
 """
@@ -22,12 +27,14 @@ DEMO_SEED_BASE = 0
 TAKEOVER_SEED_BASE = 100_000
 VALIDATION_SEED_BASE = 200_000
 EVAL_SEED_BASE = 300_000
+FINAL_SEED_BASE = 400_000
 
 SEED_BASES: dict[str, int] = {
     "demos": DEMO_SEED_BASE,
     "takeovers": TAKEOVER_SEED_BASE,
     "validation": VALIDATION_SEED_BASE,
     "evaluation": EVAL_SEED_BASE,
+    "final": FINAL_SEED_BASE,
 }
 
 # The scripted expert draws its own noise from a stream that is disjoint from the env's.
