@@ -16,10 +16,11 @@ from .conftest import make_policy
 
 
 def test_the_deploy_split_keeps_its_stage_keys_and_folders(tmp_path):
-    # Recorded on main before sim v4's cells existed: cached takeovers and evaluations stay valid.
+    # Recorded when SIM_VERSION became 4 (one observation schema): a change to the deploy split's key rebuilds
+    # every cached takeover and evaluation, so it must be deliberate (bump SIM_VERSION, then record them here).
     assert {t: deploy_fingerprint(t) for t in TASKS} == {
-        "ethernet": "d86992b0f762f4fd", "usb": "c96be04f85286b77", "sata": "5eee7e6e4ed9c1e4",
-        "charger": "95209d42550debb0"}
+        "ethernet": "3d4f2676768df927", "usb": "9b2a69e99865adf0", "sata": "74a9f3983cbdad3e",
+        "charger": "102a83406f8b8b2d"}
     cells = {t: deploy_fingerprint(t, "deploy_cells") for t in TASKS}
     assert len(set(cells.values())) == len(TASKS)  # each task's multiple reaches its key
     assert not set(cells.values()) & {deploy_fingerprint(t) for t in TASKS}

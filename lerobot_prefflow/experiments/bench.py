@@ -65,6 +65,8 @@ def aggregate(preset: Preset, per_task: dict[str, dict]) -> dict:
         "adjusted_lambda": {t: per_task[t].get("adjusted_lambda") for t in tasks},
         "validation_sweeps": {t: per_task[t].get("validation_sweep") for t in tasks},
         "constant_correction": {t: per_task[t].get("constant_correction") for t in tasks},
+        "bc_choice": {t: per_task[t].get("bc_choice") for t in tasks},
+        "posthoc_lambda": {t: per_task[t].get("posthoc_lambda") for t in tasks},
         "data_curve": {"sizes": sizes, "mean_success": curve}, "grad_norms": grad,
         "latency": first.get("latency", {}), "latency_task": tasks[0],
         "videos": [v for t in tasks for v in per_task[t].get("videos", [])],
@@ -146,8 +148,9 @@ def run_benchmark(preset: Preset, workdir: Path, docs: Path, *, stage: str = "re
     return docs / "results.md"
 
 
-TABLE_I = {"frozen": "Frozen base", "interv_bc": "Intervention BC", "qgf": "QGF", "prefflow": "PreferenceFlow",
-           "rerank5": "PreferenceFlow, rerank 5"}
+TABLE_I = {"frozen": "Frozen base", "constant": "Constant correction", "shuffled_context": "Shuffled context",
+           "interv_bc": "Intervention BC", "qgf": "QGF", "flowdagger": "FlowDAgger", "posthoc": "Post-hoc step",
+           "prefflow": "PreferenceFlow", "rerank5": "PreferenceFlow, rerank 5"}
 
 
 def summary_lines(results: dict) -> list[str]:

@@ -1,7 +1,7 @@
 """Derived datasets the baselines train on, written with LeRobot's own API from recorded datasets.
 
 - `intervention_bc_dataset`: each contiguous takeover segment becomes one episode of human actions, so Intervention
-  BC fine-tunes the base on exactly the windows PreferenceFlow learns from.
+  BC fine-tunes the base on exactly the windows PreferenceFlow learns from (optionally followed by the demos).
 - `outcome_dataset`: every frame with a complete K-step chunk from failed base rollouts (label 0) and expert demos
   (label 1), in the pairs schema with role 3, for the QGF critic.
 """
@@ -70,8 +70,13 @@ def _create(out: Path, features: dict, fps: int):
 
 
 def intervention_bc_dataset(takeovers_root: Path, out: Path, stats_from: Path | None = None,
-                            min_length: int = 2, intervention_key: str = "intervention") -> dict:
-    """One episode per takeover segment. `stats_from` (the demos) keeps the base's normalisation unchanged."""
+                            min_length: int = 2, intervention_key: str = "intervention",
+                            mix_demos: Path | None = None) -> dict:
+    """One episode per takeover segment. `stats_from` (the demos) keeps the base's normalisation unchanged.
+
+    `mix_demos`: every demo episode follows the segments (fine-tuning on takeovers alone forgets how to approach
+    and descend, which the takeover windows rarely show); the info states the mix in episodes and frames.
+    """
     src = _open(takeovers_root)
     cams = list(src.meta.camera_keys)
     flags = np.asarray(src.hf_dataset[intervention_key]).reshape(-1).astype(bool)
@@ -91,10 +96,23 @@ def intervention_bc_dataset(takeovers_root: Path, out: Path, stats_from: Path | 
             run = []
     if segments == 0:
         raise ValueError(f"{takeovers_root} has no takeover segment of ≥ {min_length} frames.")
+    takeover_frames = dst.meta.total_frames
+    demo_episodes = 0
+    if mix_demos is not None:
+        demos = _open(mix_demos)
+        demo_cams = list(demos.meta.camera_keys)
+        if demo_cams != cams:
+            raise ValueError(f"the demos' cameras {demo_cams} differ from the takeovers' {cams}")
+        for start, stop in _episode_ranges(demos):
+            for j in range(start, stop):
+                dst.add_frame(_frame(demos, j, cams))
+            dst.save_episode()
+            demo_episodes += 1
     dst.finalize()
     if stats_from is not None:
         shutil.copy(Path(stats_from) / "meta" / "stats.json", out / "meta" / "stats.json")
-    return {"segments": segments, "frames": dst.meta.total_frames}
+    return {"segments": segments, "frames": dst.meta.total_frames, "takeover_frames": takeover_frames,
+            "demo_episodes": demo_episodes, "demo_frames": dst.meta.total_frames - takeover_frames}
 
 
 def outcome_dataset(sources: Iterable[tuple[Path, float, list[int] | None]], out: Path, scored_steps: int,

@@ -79,11 +79,12 @@ SCORER_THREADS = 1
 
 
 def lerobot_train(out: Path, dataset_root: Path, steps: int, batch: int, policy_args: list[str], seed: int,
-                  log_name: str, threads: int | None = None) -> Path:
-    """lerobot-train into `out/train`; returns the final `pretrained_model` folder. `threads`: torch's CPU threads."""
+                  log_name: str, threads: int | None = None, save_every: int | None = None) -> Path:
+    """lerobot-train into `out/train`; returns the final `pretrained_model` folder. `threads`: torch's CPU threads;
+    `save_every`: also keep the checkpoints of every multiple of it (`train/checkpoints/<step:06d>`)."""
     cmd = [str(BIN / "lerobot-train"), *policy_args, f"--dataset.repo_id=local/{dataset_root.name}",
            f"--dataset.root={dataset_root}", f"--output_dir={out / 'train'}", f"--steps={steps}",
-           f"--save_freq={steps}", f"--batch_size={batch}", f"--seed={seed}", "--policy.device=cpu",
+           f"--save_freq={save_every or steps}", f"--batch_size={batch}", f"--seed={seed}", "--policy.device=cpu",
            "--policy.push_to_hub=false", "--trackio.enable=false", "--num_workers=0", f"--log_freq={max(1, steps // 20)}"]
     _run(cmd, out / f"{log_name}.log",
          {"OMP_NUM_THREADS": str(threads), "MKL_NUM_THREADS": str(threads)} if threads else None)
@@ -257,22 +258,39 @@ class Benchmark:
 
     # 6. ---------------------------------------------------------------------------------------------------
     def intervention_bc(self, task: str, base: StageResult, takeovers: StageResult, demos: StageResult,
-                        seed: int) -> StageResult:
+                        seed: int, lr: float | None = None) -> StageResult:
+        """The base fine-tuned on the takeover segments (with the demos when `Preset.bc_mix_demos`).
+
+        `lr` None: the base config's schedule, one checkpoint after `bc_steps` (the 1-step benchmark's baseline).
+        Otherwise a constant learning rate `lr` (no warm-up, no decay) with a checkpoint at every step count of
+        `Preset.bc_steps_grid`, so the steps of the grid cost one training: `model_<steps>` each.
+        """
         from .datasets import intervention_bc_dataset
 
         p = self.preset
+        grid = sorted(p.bc_steps_grid) if lr is not None else [p.bc_steps]
         inputs = {"base": base.key, "takeovers": takeovers.key, "steps": p.bc_steps, "seed": seed}
+        if lr is not None or p.bc_mix_demos:  # the original single-run stage keeps its key
+            inputs.update(lr=lr, steps=grid, mix_demos=p.bc_mix_demos, demos=demos.key)
 
         def build(tmp: Path) -> dict:
             info = intervention_bc_dataset(takeovers.path / "dataset", tmp / "dataset",
-                                           stats_from=demos.path / "dataset")
-            ckpt = lerobot_train(tmp, tmp / "dataset", p.bc_steps, p.base_batch,
-                                 [f"--policy.path={(base.path / 'model').resolve()}"], seed, "train_bc")
+                                           stats_from=demos.path / "dataset",
+                                           mix_demos=demos.path / "dataset" if p.bc_mix_demos else None)
+            args = [f"--policy.path={(base.path / 'model').resolve()}"]
+            if lr is not None:
+                args += [f"--policy.optimizer_lr={lr}", "--policy.scheduler_warmup_steps=0",
+                         f"--policy.scheduler_decay_steps={grid[-1]}", f"--policy.scheduler_decay_lr={lr}"]
+            ckpt = lerobot_train(tmp, tmp / "dataset", grid[-1], p.base_batch, args, seed, "train_bc",
+                                 save_every=math.gcd(*grid) if len(grid) > 1 else None)
             (tmp / "model").symlink_to(ckpt.relative_to(tmp))
-            return info
+            for steps in grid:
+                (tmp / f"model_{steps}").symlink_to(Path("train") / "checkpoints" / f"{steps:06d}" / "pretrained_model")
+            return {**info, "lr": lr, "steps_grid": grid}
 
-        return self._stage(f"bc:{task}:s{seed}", self._task_dir(task) / "baselines" / f"interv_bc_s{seed}", inputs,
-                           build)
+        suffix = "" if lr is None else f"_lr{lr:g}"
+        return self._stage(f"bc:{task}:s{seed}{suffix}",
+                           self._task_dir(task) / "baselines" / f"interv_bc_s{seed}{suffix}", inputs, build)
 
     def rollouts(self, task: str, base: StageResult) -> list[tuple[StageResult, list[int]]]:
         """Frozen-base rollouts in waves until `failed_rollouts` of them have failed, or the cap is reached.
@@ -326,8 +344,9 @@ class Benchmark:
 
     # 7. ---------------------------------------------------------------------------------------------------
     def evaluate(self, task: str, model: StageResult, label: str, purpose: str, n_episodes: int,
-                 overrides: dict | None = None) -> StageResult:
-        """Success on `n_episodes` seeds of `purpose` (validation or evaluation) with config `overrides`."""
+                 overrides: dict | None = None, checkpoint: str = "model") -> StageResult:
+        """Success on `n_episodes` seeds of `purpose` (validation or evaluation) with config `overrides`;
+        `checkpoint`: which of the stage's checkpoints (e.g. Intervention BC's `model_<steps>`)."""
         from lerobot_prefflow.sim.evaluation import evaluate_batched
         from lerobot_prefflow.sim.recording import make_env
         from lerobot_prefflow.sim.seeds import episode_seeds
@@ -339,12 +358,15 @@ class Benchmark:
         inputs = {"model": model.key, "deploy": deploy_fingerprint(task, p.deploy_split), "purpose": purpose,
                   "episodes": n_episodes,
                   "overrides": overrides, "episode_length": p.episode_length, "batch_size": batch_size}
+        if checkpoint != "model":
+            inputs["checkpoint"] = checkpoint
         tag = "_".join(f"{k}{_tag(v)}" for k, v in sorted(overrides.items())) or "default"
+        tag += "" if checkpoint == "model" else f"_{checkpoint}"
 
         def build(tmp: Path) -> dict:
             envs = [make_env(task, p.deploy_split, p.image_size, p.episode_length) for _ in range(batch_size)]
             try:
-                adapter = LeRobotPolicyAdapter(model.path / "model", env_config_for(task, p.deploy_split,
+                adapter = LeRobotPolicyAdapter(model.path / checkpoint, env_config_for(task, p.deploy_split,
                                                                                      p.image_size, p.episode_length),
                                                overrides=overrides)
                 guided = adapter.policy.record_guidance_stats() if adapter.policy.name == "prefflow" else []

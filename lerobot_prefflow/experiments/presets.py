@@ -47,6 +47,18 @@ class Preset:
     # is the best of `constant_scales` on validation seeds.
     controls: bool = False
     constant_scales: tuple[float, ...] = (0.5, 1.0, 2.0)
+    # Intervention BC tuned as carefully as λ: a constant learning rate from `bc_lrs` × the steps of
+    # `bc_steps_grid` (one training per rate, a checkpoint per step count), chosen on validation seeds; empty
+    # `bc_lrs`: one fine-tune of `bc_steps` on the base config's schedule. `bc_mix_demos`: the demos join the
+    # takeover segments in the fine-tuning set.
+    bc_lrs: tuple[float, ...] = ()
+    bc_steps_grid: tuple[int, ...] = ()
+    bc_mix_demos: bool = False
+    # Table I's other uses of the same scorer: one post-hoc gradient step on the finished chunk
+    # (`guidance_schedule=posthoc`, its own λ on validation) and reranking 5 base samples.
+    scorer_variants: bool = False
+    # λ grids (PreferenceFlow, QGF, the post-hoc step) grow by doubling while their largest λ is the best.
+    extend_lambda_grid: bool = False
     # The seed range (sim/seeds.py) of the reported evaluations; `final` only for the final Table I.
     eval_seeds: str = "evaluation"
     # Minutes a run from nothing took on 2 CPU cores (the console's ETA); None: unknown.
@@ -115,3 +127,12 @@ PRESETS["paper_cells"] = Preset(**{**PRESETS["paper"].to_dict(), "name": "paper_
                                    "deploy_split": "deploy_cells", "controls": True, "expected_minutes": None})
 PRESETS["main_cells"] = Preset(**{**PRESETS["main"].to_dict(), "name": "main_cells",
                                   "deploy_split": "deploy_cells", "controls": True, "expected_minutes": None})
+
+# Table I at pi05's 10 flow steps (issue 29): the four shipped bases on the multi-cell gap a constant cannot close,
+# every baseline tuned on validation seeds, Table IV's controls, and the final seed range nothing else touches.
+# One run per training seed (`--seed`); `python -m lerobot_prefflow.experiments.seeds` pairs the seeds' results.
+PRESETS["table1"] = Preset(**{**PRESETS["paper"].to_dict(), "name": "table1", "deploy_split": "deploy_cells",
+                              "shipped_base": True, "controls": True, "ablations": False, "scorer_variants": True,
+                              "data_sizes": (0, 50), "eval_seeds": "final", "bc_lrs": (1e-4, 3e-4),
+                              "bc_steps_grid": (200, 400), "bc_mix_demos": True, "extend_lambda_grid": True,
+                              "expected_minutes": None})

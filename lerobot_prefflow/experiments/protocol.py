@@ -13,16 +13,49 @@ from .controls import run_controls
 from .pipeline import SCORER_VARIANTS, Benchmark, episodes_for_data_size
 
 
+LAMBDA_CAP = 64.0  # the largest λ an extended grid reaches
+
+
 def choose_lambda(bench: Benchmark, task: str, model, label: str, grid: list[float], extra: dict | None = None):
-    """Best validation success over `grid` (ties → the smaller λ, the more conservative choice)."""
+    """Best validation success over `grid` (ties → the smaller λ, the more conservative choice).
+
+    With `Preset.extend_lambda_grid`, while the best λ is the grid's largest, λ doubles until validation stops
+    rising (or `LAMBDA_CAP`), so no method is held back by a grid that ends too early.
+    """
     p = bench.preset
     scores = []
-    for lam in grid:
+
+    def score(lam: float) -> None:
         res = bench.evaluate(task, model, f"{label}_val", "validation", p.val_episodes,
                              {"guidance_weight": lam, **(extra or {})})
         scores.append((res.info["success_rate"], -lam, lam))
+
+    for lam in grid:
+        score(lam)
+    while p.extend_lambda_grid and max(scores)[2] == max(s[2] for s in scores) and 2 * max(grid) <= LAMBDA_CAP:
+        grid = [*grid, 2 * max(grid)]
+        score(grid[-1])
+        if scores[-1][0] <= max(scores[:-1])[0]:
+            break  # stopped rising
     best = max(scores)
     return best[2], {lam: s for s, _, lam in scores}
+
+
+def choose_bc(bench: Benchmark, task: str, bcs: dict) -> tuple[tuple, dict]:
+    """Intervention BC's (learning rate, steps) with the best validation success (ties → fewer steps, then the
+    smaller rate: the smaller change to the base). One untuned fine-tune (`lr` None) is chosen as it is."""
+    p = bench.preset
+    if list(bcs) == [None]:
+        return (None, p.bc_steps), {}
+    scores, sweep = [], {}
+    for lr, stage in bcs.items():
+        for steps in sorted(p.bc_steps_grid):
+            res = bench.evaluate(task, stage, f"interv_bc_lr{lr:g}_val", "validation", p.val_episodes,
+                                 checkpoint=f"model_{steps}")
+            sweep[f"lr={lr:g},steps={steps}"] = res.info["success_rate"]
+            scores.append((res.info["success_rate"], -steps, -lr, lr, steps))
+    best = max(scores)
+    return (best[3], best[4]), sweep
 
 
 def run_task(bench: Benchmark, task: str, until: str, measure_latency_now: bool = True) -> dict:
@@ -58,7 +91,8 @@ def run_task(bench: Benchmark, task: str, until: str, measure_latency_now: bool 
     if until == "scorers":
         return out
     if p.baselines:
-        bc = bench.intervention_bc(task, base, takeovers, demos, seed)
+        bcs = {lr: bench.intervention_bc(task, base, takeovers, demos, seed, lr) for lr in p.bc_lrs} \
+            or {None: bench.intervention_bc(task, base, takeovers, demos, seed)}
         qgf = bench.qgf(task, base, demos, seed)
         out["data"].update(qgf_rollouts=qgf.info.get("rollout_episodes"),
                            qgf_failed_rollouts=qgf.info.get("failed_rollouts_used"))
@@ -70,8 +104,9 @@ def run_task(bench: Benchmark, task: str, until: str, measure_latency_now: bool 
     n = p.eval_episodes
     m = out["methods"]
 
-    def report(key: str, model, overrides: dict | None = None, label: str | None = None) -> dict:
-        res = bench.evaluate(task, model, label or key, p.eval_seeds, n, overrides)
+    def report(key: str, model, overrides: dict | None = None, label: str | None = None,
+               checkpoint: str = "model") -> dict:
+        res = bench.evaluate(task, model, label or key, p.eval_seeds, n, overrides, checkpoint)
         result = json.loads((res.path / "result.json").read_text())
         # every episode's (evaluation seed, success): the paired statistics pair methods episode by episode
         m[key] = {**res.info, "outcomes": [[int(s), bool(ok)] for s, ok in zip(result["seeds"], result["successes"],
@@ -83,7 +118,11 @@ def run_task(bench: Benchmark, task: str, until: str, measure_latency_now: bool 
 
     report("frozen", base)
     if p.baselines:
-        report("interv_bc", bc)
+        (lr, steps), bc_sweep = choose_bc(bench, task, bcs)
+        out["bc_choice"] = {"lr": lr, "steps": steps, "validation": bc_sweep,
+                            "mix": {k: bcs[lr].info.get(k) for k in ("segments", "takeover_frames", "demo_episodes",
+                                                                      "demo_frames")}}
+        report("interv_bc", bcs[lr], checkpoint="model" if lr is None else f"model_{steps}")
         lam_qgf, _ = choose_lambda(bench, task, qgf, "qgf", grid)
         report("qgf", qgf, {"guidance_weight": lam_qgf})
     lam, sweep = choose_lambda(bench, task, scorers["full"], "prefflow", grid)
@@ -100,8 +139,12 @@ def run_task(bench: Benchmark, task: str, until: str, measure_latency_now: bool 
             report(f"{variant}@adjusted", scorers[variant], {"guidance_weight": lam_v}, label=f"{variant}_adjusted")
     for variant in ("temporal_sa", "random_labels", "prefix_embeddings") if p.ablations else ():
         report(variant, scorers[variant], {"guidance_weight": lam})
-    if p.ablations:
+    if p.ablations or p.scorer_variants:
         report("rerank5", scorers["full"], {"inference_mode": "rerank", "rerank_candidates": 5})
+    if p.scorer_variants:
+        lam_post, _ = choose_lambda(bench, task, scorers["full"], "posthoc", grid, {"guidance_schedule": "posthoc"})
+        out.setdefault("posthoc_lambda", lam_post)
+        report("posthoc", scorers["full"], {"guidance_weight": lam_post, "guidance_schedule": "posthoc"})
     if p.controls:
         run_controls(bench, task, scorers["full"], pairs, lam, report, out)
     curve = {}

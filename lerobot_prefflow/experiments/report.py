@@ -10,9 +10,13 @@ from ..extras import require_extra
 from .stats import wilson_interval
 
 METHOD_NAMES = {
-    "frozen": "Frozen pi05_small", "interv_bc": "Intervention BC", "qgf": "QGF (outcome critic)",
+    "frozen": "Frozen pi05_small", "constant": "Constant correction (control)",
+    "shuffled_context": "Shuffled context (control)", "posthoc": "Post-hoc step", "rerank5": "Rerank 5",
+    "interv_bc": "Intervention BC", "qgf": "QGF (outcome critic)", "flowdagger": "FlowDAgger",
     "prefflow": "**PreferenceFlow**",
 }
+TABLE_I_ROWS = ("frozen", "constant", "shuffled_context", "posthoc", "rerank5", "interv_bc", "qgf", "flowdagger",
+                "prefflow")
 
 
 def cell(result: dict | None) -> str:
@@ -67,7 +71,8 @@ def write_report(results: dict, out_md: Path, out_json: Path, figures_dir: Path,
     md = [f"# Simulated reproduction: preset `{results['preset']['name']}`", "",
           f"Command: `{command}`  ", f"Machine: {results['machine']}  ",
           f"Training seeds: {results['preset']['training_seeds']}; trials per task and method: "
-          f"{results['preset']['eval_episodes']} (evaluation seeds, disjoint from data and validation seeds); "
+          f"{results['preset']['eval_episodes']} ({results['preset'].get('eval_seeds', 'evaluation')} seeds, "
+          "disjoint from data and validation seeds); "
           f"λ chosen on {results['preset']['val_episodes']} validation episodes per task from "
           f"{list(results['preset']['guidance_grid'])}.  ",
           "Cells: success % [95 % Wilson interval]; Mean is the arithmetic mean over tasks.", ""]
@@ -78,8 +83,8 @@ def write_report(results: dict, out_md: Path, out_json: Path, figures_dir: Path,
                f"`{base['trained_by']}` (provenance: `lerobot_prefflow/shipped_bases/{t}/provenance.json`).  "]
     md += [""] if results.get("shipped_bases") else []
     md += ["## Table I: main results", ""]
-    md += table([(METHOD_NAMES[m], r.get(m, {})) for m in ("frozen", "interv_bc", "qgf", "prefflow")], tasks,
-                delta_vs=r.get("frozen", {}))
+    rows = [m for m in TABLE_I_ROWS if m in r or m in ("frozen", "interv_bc", "qgf", "prefflow")]
+    md += table([(METHOD_NAMES[m], r.get(m, {})) for m in rows], tasks, delta_vs=r.get("frozen", {}))
     md += ["", "Chosen λ per task: " + ", ".join(f"{t}: {results['chosen_lambda'].get(t)}" for t in tasks), ""]
     md += _skipped_methods([m for m in ("interv_bc", "qgf") if not r.get(m)])
     md += _ablations(r, tasks, results) + _comparisons(r, tasks, results)

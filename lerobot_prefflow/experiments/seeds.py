@@ -19,8 +19,10 @@ from .stats import wilson_interval
 
 # (table, row key, label) in the paper's order; rows a run does not have are left out.
 ROWS = [
-    ("Table I", "frozen", "Frozen pi05_small"), ("Table I", "interv_bc", "Intervention BC"),
-    ("Table I", "qgf", "QGF (outcome critic)"), ("Table I", "prefflow", "**PreferenceFlow**"),
+    ("Table I", "frozen", "Frozen pi05_small"), ("Table I", "constant", "Constant correction (control)"),
+    ("Table I", "shuffled_context", "Shuffled context (control)"), ("Table I", "posthoc", "Post-hoc step"),
+    ("Table I", "interv_bc", "Intervention BC"), ("Table I", "qgf", "QGF (outcome critic)"),
+    ("Table I", "flowdagger", "FlowDAgger"), ("Table I", "prefflow", "**PreferenceFlow**"),
     ("Table II", "no_cap@fixed", "Without gradient cap, fixed λ"),
     ("Table II", "no_cap@adjusted", "Without gradient cap, adjusted λ"),
     ("Table II", "no_zero@fixed", "Without zero-gradient, fixed λ"),
