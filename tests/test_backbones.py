@@ -121,3 +121,22 @@ def test_base_check_accepts_each_family_and_names_them_when_refusing():
         supported_base_config(SmolVLAConfig(adapt_to_pi_aloha=True))
     with pytest.raises(BaseResolutionError, match="use_cache"):
         supported_base_config(SmolVLAConfig(use_cache=False))
+
+
+@pytest.mark.parametrize("fixture", ["base_dir", "pi0_dir", "smolvla_dir"])
+def test_prefix_both_is_the_embeddings_then_the_hidden_states(fixture, request):
+    """`feature_source=prefix_both`: one sequence of every prefix token's input embedding, then its hidden state,
+    with the mask repeated (pi0 keeps its state token at the end)."""
+    base_dir = request.getfixturevalue(fixture)
+    seen = {}
+    for source in ("prefix_embeddings", "prefix_hidden_states", "prefix_both"):
+        policy, batch = prefflow_and_batch(base_dir, feature_source=source)
+        with torch.no_grad():
+            seen[source] = policy.backbone.encode(batch)
+    emb, hid, both = seen["prefix_embeddings"], seen["prefix_hidden_states"], seen["prefix_both"]
+    extra = 1 if fixture == "pi0_dir" else 0  # pi0's state token
+    n = emb.tokens.shape[1] - extra
+    assert both.tokens.shape[1] == 2 * n + extra and both.tokens.dtype == torch.float32
+    torch.testing.assert_close(both.tokens[:, :n], emb.tokens[:, :n])
+    torch.testing.assert_close(both.tokens[:, n:2 * n], hid.tokens[:, :n])
+    torch.testing.assert_close(both.mask[:, :n], both.mask[:, n:2 * n])

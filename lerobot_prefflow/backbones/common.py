@@ -55,6 +55,14 @@ class PolicyBackbone:
         self.action_dim = cfg.output_features["action"].shape[0]
         self.prefix_encodes = 0  # counted so tests and benchmarks can check "once per chunk"
 
+    def select_features(self, embeddings: Tensor, hidden: Tensor, pad_masks: Tensor) -> tuple[Tensor, Tensor]:
+        """(tokens, mask) of `feature_source` from the prefix pass's input embeddings and last hidden states."""
+        if self.feature_source == "prefix_hidden_states":
+            return hidden, pad_masks
+        if self.feature_source == "prefix_embeddings":
+            return embeddings, pad_masks
+        return torch.cat([embeddings, hidden], dim=1), torch.cat([pad_masks, pad_masks], dim=1)
+
     def sample_noise(self, batch_size: int, device: torch.device) -> Tensor:
         return self.model.sample_noise((batch_size, self.chunk_size, self.padded_action_dim), device)
 

@@ -34,10 +34,11 @@ class PI0Backbone(PI05Backbone):
 
     def encode(self, batch: dict[str, Tensor]) -> EncodedObservation:
         """pi0's prefix pass plus the state token; the sampler keeps the state for `denoise_step`."""
-        tokens, pad_masks, past_key_values = self._prefix_pass(batch)
+        embs, hidden, pad_masks, past_key_values = self._prefix_pass(batch)
+        tokens, mask = self.select_features(embs, hidden, pad_masks)
         state = self.policy.prepare_state(batch)
-        tokens = torch.cat([tokens, self.state_token(state)], dim=1)
-        mask = torch.cat([pad_masks, pad_masks.new_ones(pad_masks.shape[0], 1)], dim=1)
+        tokens = torch.cat([tokens.to(torch.float32), self.state_token(state)], dim=1)
+        mask = torch.cat([mask, mask.new_ones(mask.shape[0], 1)], dim=1)
         return EncodedObservation(tokens=tokens, mask=mask, sampler_state=(pad_masks, past_key_values, state))
 
     def velocity(self, encoded: EncodedObservation, x_t: Tensor, t: Tensor) -> Tensor:

@@ -24,8 +24,9 @@ class PI05Backbone(PolicyBackbone):
         self.num_inference_steps = policy.config.num_inference_steps
         self.conditioning_dim = self.model.paligemma_with_expert.paligemma.config.text_config.hidden_size
 
-    def _prefix_pass(self, batch: dict[str, Tensor]) -> tuple[Tensor, Tensor, object]:
-        """The base's prefix embedding and prefix forward (as its `sample_actions`): tokens, pad mask, KV cache."""
+    def _prefix_pass(self, batch: dict[str, Tensor]) -> tuple[Tensor, Tensor, Tensor, object]:
+        """The base's prefix embedding and prefix forward (as its `sample_actions`): input embeddings, last hidden
+        states, pad mask, KV cache."""
         self.prefix_encodes += 1
         images, img_masks = self.policy._preprocess_images(batch)  # noqa: SLF001  (the policy's own preprocessing)
         tokens, masks = batch[OBS_LANGUAGE_TOKENS], batch[OBS_LANGUAGE_ATTENTION_MASK]
@@ -40,13 +41,14 @@ class PI05Backbone(PolicyBackbone):
             inputs_embeds=[embs, None],
             use_cache=True,
         )
-        features = hidden if self.feature_source == "prefix_hidden_states" else embs
-        return features.to(torch.float32), pad_masks, past_key_values
+        return embs, hidden, pad_masks, past_key_values
 
     def encode(self, batch: dict[str, Tensor]) -> EncodedObservation:
         """pi05's prefix pass (as in `PI05Pytorch.sample_actions`), keeping the tokens it discards."""
-        tokens, pad_masks, past_key_values = self._prefix_pass(batch)
-        return EncodedObservation(tokens=tokens, mask=pad_masks, sampler_state=(pad_masks, past_key_values))
+        embs, hidden, pad_masks, past_key_values = self._prefix_pass(batch)
+        tokens, mask = self.select_features(embs, hidden, pad_masks)
+        return EncodedObservation(tokens=tokens.to(torch.float32), mask=mask,
+                                  sampler_state=(pad_masks, past_key_values))
 
     def velocity(self, encoded: EncodedObservation, x_t: Tensor, t: Tensor) -> Tensor:
         """v(x_t, t), shape (B, H, padded_action_dim), float32. pi05 clones the KV cache itself."""

@@ -15,7 +15,9 @@ import torch
 from torch import Tensor
 
 # Which frozen tokens the scorer reads: the base's prefix input embeddings, or its prefix hidden states.
-FeatureSource = Literal["prefix_embeddings", "prefix_hidden_states"]
+# What the scorer reads of the base's prefix: its input embeddings (images and prompt as the VLM receives them),
+# the last layer's hidden states, or both as one sequence (each token twice, embedding then hidden state).
+FeatureSource = Literal["prefix_embeddings", "prefix_hidden_states", "prefix_both"]
 FEATURE_SOURCES: tuple[str, ...] = get_args(FeatureSource)
 # Time conventions. Guidance needs the clean estimate â0 and which way a velocity moves x; both follow from the
 # noise level σ (1 at noise, 0 at the action) and s = dx/dσ ÷ v: â0 = x_t − σ·s·v, and v' = v − s·λ·∇F.

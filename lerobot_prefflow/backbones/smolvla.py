@@ -48,8 +48,8 @@ class SmolVLABackbone(PolicyBackbone):
             inputs_embeds=[embs, None],
             use_cache=True,
         )
-        features = hidden if self.feature_source == "prefix_hidden_states" else embs
-        return EncodedObservation(tokens=features.to(torch.float32), mask=pad_masks.bool(),
+        tokens, mask = self.select_features(embs, hidden, pad_masks)
+        return EncodedObservation(tokens=tokens.to(torch.float32), mask=mask.bool(),
                                   sampler_state=(pad_masks, past_key_values))
 
     def velocity(self, encoded: EncodedObservation, x_t: Tensor, t: Tensor) -> Tensor:
