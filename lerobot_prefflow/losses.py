@@ -51,3 +51,24 @@ def noisy_anchor_actions(actions: Tensor, sigma: float, generator: torch.Generat
     """a_E + ε, ε ~ N(0, σ_a² I)."""
     noise = torch.randn(actions.shape, generator=generator, device=actions.device, dtype=actions.dtype)
     return actions + sigma * noise
+
+
+def other_episode_partner(episodes: Tensor) -> tuple[Tensor, Tensor]:
+    """For each row, the index of the nearest following row (cyclically) from another episode, and whether one
+    exists: the partner whose human chunk serves as the cross-state negative."""
+    n = episodes.shape[0]
+    partner = torch.arange(n, device=episodes.device)
+    found = torch.zeros(n, dtype=torch.bool, device=episodes.device)
+    for shift in range(1, n):
+        candidate = (torch.arange(n, device=episodes.device) + shift) % n
+        take = ~found & (episodes[candidate] != episodes)
+        partner = torch.where(take, candidate, partner)
+        found |= take
+        if bool(found.all()):
+            break
+    return partner, found
+
+
+def cross_state_loss(own_scores: Tensor, other_scores: Tensor, temperature: float = 1.0) -> Tensor:
+    """Bradley–Terry of a state's own human chunk over another state's human chunk, both scored at that state."""
+    return bradley_terry_loss(own_scores, other_scores, temperature)

@@ -60,3 +60,20 @@ def test_total_and_accuracy():
     assert total_preference_loss(torch.tensor(1.0), torch.tensor(2.0), torch.tensor(3.0), 0.5, 0.1).item() == \
         pytest.approx(1.0 + 1.0 + 0.3)
     assert pair_accuracy(torch.tensor([1.0, 0.0, 2.0]), torch.tensor([0.0, 0.0, 3.0])).item() == pytest.approx(1 / 3)
+
+
+def test_each_row_is_partnered_with_the_next_row_of_another_episode():
+    from lerobot_prefflow.losses import other_episode_partner
+
+    partner, found = other_episode_partner(torch.tensor([3, 3, 5, 7, 7]))
+    assert partner.tolist() == [2, 2, 3, 0, 0] and found.all()
+    partner, found = other_episode_partner(torch.tensor([4, 4]))
+    assert not found.any()  # one episode only: no cross-state negative exists
+
+
+def test_cross_state_loss_is_bradley_terry_of_own_over_other():
+    from lerobot_prefflow.losses import cross_state_loss
+
+    own, other = torch.tensor([2.0, 0.0]), torch.tensor([0.0, 0.0])
+    assert cross_state_loss(own, other).item() == pytest.approx(bradley_terry_loss(own, other).item())
+    assert cross_state_loss(own, own).item() == pytest.approx(math.log(2))

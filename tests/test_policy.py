@@ -178,3 +178,21 @@ def test_both_feature_sources(base_dir, processors, source):
     assert encoded.tokens.shape[:2] == encoded.mask.shape and encoded.tokens.dtype == torch.float32
     loss, _ = policy(pre(raw_batch(2)))
     assert torch.isfinite(loss)
+
+
+def test_the_cross_state_term_scores_another_episodes_human_chunk_at_each_state(base_dir, processors):
+    """lambda_cross_state > 0 (an extension of the paper's objective): a logged, differentiable extra term."""
+    pre, _ = processors
+    policy = make_policy(base_dir, lambda_cross_state=0.5)
+    raw = raw_batch(6, roles=[1.0] * 6)
+    with pytest.raises(KeyError, match="episode_index"):
+        policy(pre(raw))
+    raw["episode_index"] = torch.tensor([0, 0, 1, 1, 2, 2])  # one pairs-dataset episode per takeover episode
+    loss, logs = policy(pre(raw))
+    assert logs["loss_cross"] > 0
+    expected = logs["loss_pref"] + policy.config.lambda_cap * logs["loss_cap"] + 0.5 * logs["loss_cross"]
+    assert logs["loss"] == pytest.approx(expected, rel=1e-5)
+    loss.backward()
+    assert all(p.grad is not None for p in policy.scorer.parameters() if p.requires_grad)
+    plain = make_policy(base_dir)
+    assert "loss_cross" not in plain(pre(raw))[1]

@@ -58,6 +58,11 @@ class PrefflowConfig(PreTrainedConfig):
     lambda_cap: float = 1.0
     lambda_zero: float = 0.1
     anchor_noise_std: float = 0.05  # σ_a of the zero-gradient anchors
+    # An extension of the paper's objective (0 = the paper's): each pair's human chunk must also beat the human
+    # chunk of a pair from another takeover episode (another pairs-dataset episode in the batch), scored at this pair's state, weighted by this. Bradley–Terry
+    # alone rewards any difference between human and robot chunks, including ones common to every state (press
+    # deeper, move slower); this term is won only by reading the state.
+    lambda_cross_state: float = 0.0
     # Randomised-label control (paper Table IV): flip this fraction of pairs, chosen by dataset index and seed.
     label_flip_fraction: float = 0.0
     label_flip_seed: int = 0
@@ -155,6 +160,8 @@ class PrefflowConfig(PreTrainedConfig):
         if self.feature_cache_dtype not in ("float16", "float32"):
             raise ValueError(
                 f"prefflow: `feature_cache_dtype` must be float16 or float32, got {self.feature_cache_dtype!r}.")
+        if self.lambda_cross_state < 0:
+            raise ValueError(f"prefflow: `lambda_cross_state` must be >= 0, got {self.lambda_cross_state}.")
         if self.objective not in ("preference", "outcome"):
             raise ValueError(f"prefflow: `objective` must be 'preference' or 'outcome', got {self.objective!r}.")
         if self.feature_source not in FEATURE_SOURCES:

@@ -58,7 +58,9 @@ from ...guidance import (
 from ...losses import (
     bradley_terry_loss,
     gradient_cap_loss,
+    cross_state_loss,
     noisy_anchor_actions,
+    other_episode_partner,
     total_preference_loss,
     zero_gradient_loss,
 )
@@ -91,6 +93,8 @@ class ScoredBatch:
     rejected_grads: Tensor | None = None
     anchor_grads: Tensor | None = None  # (M, K, A) at the expert's chunks a^E
     noisy_anchor_grads: Tensor | None = None  # at a^E + ε, what the zero-gradient loss penalises
+    own_scores: Tensor | None = None  # (P,) F(s_i, h_i) for the pairs that have a cross-state partner
+    other_scores: Tensor | None = None  # (P,) F(s_i, h_j), h_j a pair's human chunk from another episode
 
 
 class PrefflowPolicy(PrefflowHubMixin, PreTrainedPolicy):
@@ -302,6 +306,19 @@ class PrefflowPolicy(PrefflowHubMixin, PreTrainedPolicy):
             )
             scored.preferred_scores, scored.rejected_scores = scores.chunk(2)
             scored.preferred_grads, scored.rejected_grads = grads.chunk(2)
+            if cfg.lambda_cross_state > 0:
+                # prefflow-pairs writes one dataset episode per takeover episode (anchors: one per demo), and
+                # LeRobot's preprocessor keeps `episode_index` (its own `prefflow.*` columns it drops)
+                if "episode_index" not in batch:
+                    raise KeyError("prefflow: lambda_cross_state > 0 needs the batch's `episode_index` (LeRobot's "
+                                   "dataset adds it); train with lerobot-train on a `prefflow-pairs` dataset.")
+                partner, found = other_episode_partner(batch["episode_index"].reshape(-1)[pairs].to(h.device))
+                if found.any():
+                    other, _ = score_and_gradient(self.scorer, ctx[found], mask[found], h[partner[found]],
+                                                  create_graph=create_graph)
+                    own = torch.where(flip.reshape(-1), scored.rejected_scores, scored.preferred_scores)  # F(s, h)
+                    scored.own_scores = own[found]
+                    scored.other_scores = other
         if anchors.any():
             ctx, mask, expert = context[anchors], token_mask[anchors], human[anchors]
             if clean_anchors:
@@ -338,6 +355,10 @@ class PrefflowPolicy(PrefflowHubMixin, PreTrainedPolicy):
             zero_loss = zero_gradient_loss(scored.noisy_anchor_grads)
             metrics.add_anchors(noisy_grads=scored.noisy_anchor_grads)
         loss = total_preference_loss(pref_loss, cap_loss, zero_loss, cfg.lambda_cap, cfg.lambda_zero)
+        cross_loss = scored.zero
+        if scored.own_scores is not None:
+            cross_loss = cross_state_loss(scored.own_scores, scored.other_scores, cfg.temperature)
+            loss = loss + cfg.lambda_cross_state * cross_loss
         role = batch[ROLE].reshape(-1)
         logs: dict[str, float] = {"n_pairs": float((role == ROLE_PAIR).sum()),
                                   "n_anchors": float((role == ROLE_ANCHOR).sum())}
@@ -345,6 +366,8 @@ class PrefflowPolicy(PrefflowHubMixin, PreTrainedPolicy):
                      if value is not None and not key.startswith("n_")})
         logs.update(loss=loss.item(), loss_pref=pref_loss.item(), loss_cap=cap_loss.item(),
                     loss_zero=zero_loss.item())
+        if cfg.lambda_cross_state > 0:
+            logs["loss_cross"] = cross_loss.item()
         return loss, logs
 
     def validation_metrics(self, preprocessor, dataset, *, max_frames: int | None = 512, batch_size: int = 16,
