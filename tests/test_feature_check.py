@@ -55,6 +55,8 @@ def test_the_check_survives_a_save_and_reload(tmp_path):
     pre = _pipeline()
     pre.save_pretrained(tmp_path)
     assert FEATURE_CHECK_STEP in (tmp_path / "policy_preprocessor.json").read_text()
+    # the tokenizer is rebuilt from code: no artifact folder, so a checkpoint is its flat files
+    assert not (tmp_path / "tokenizer").exists() and '"artifacts"' not in (tmp_path / "policy_preprocessor.json").read_text()
     loaded = PolicyProcessorPipeline.from_pretrained(tmp_path, config_filename="policy_preprocessor.json")
     with pytest.raises(FeatureMismatchError):
         loaded(_observation(7))

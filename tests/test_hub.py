@@ -34,11 +34,10 @@ from lerobot_prefflow.base import BaseResolutionError, fingerprint_weights
 PAIRS_REPO = "local/prefflow_pairs_synthetic"
 EXPECTED_FILES = {
     "README.md", "config.json", "model.safetensors", "train_config.json",
-    "policy_preprocessor.json", "policy_preprocessor_step_4_prefflow_base_normalizer.safetensors",
-    "policy_preprocessor_step_5_prefflow_chunk_normalizer.safetensors",
+    "policy_preprocessor.json", "policy_preprocessor_step_5_prefflow_base_normalizer.safetensors",
+    "policy_preprocessor_step_6_prefflow_chunk_normalizer.safetensors",
     "policy_postprocessor.json", "policy_postprocessor_step_1_prefflow_base_unnormalizer.safetensors",
-    # LeRobot 0.7's tokenizer step saves the base's (small, code-built) tokenizer with the preprocessor
-    "tokenizer/tokenizer.json", "tokenizer/tokenizer_config.json",
+    # no tokenizer/ folder: the small bases' tokenizer step rebuilds its tokenizer from code (save_artifacts)
 }
 
 

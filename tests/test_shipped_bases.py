@@ -40,3 +40,37 @@ def test_a_shipped_base_matches_its_provenance_and_the_schema(task):
     config = json.loads((folder / "config.json").read_text())
     assert config["input_features"]["observation.state"]["shape"] == [len(STATE_NAMES)]
     assert config["output_features"]["action"]["shape"] == [len(ACTION_NAMES)]
+
+
+def test_a_shipped_bases_saved_pipeline_refuses_an_observation_of_another_schema():
+    """The shipped base's own preprocessor (as lerobot-eval / lerobot-rollout load it) names both feature sets."""
+    import torch
+    from lerobot.processor import PolicyProcessorPipeline
+
+    from lerobot_prefflow.policies.feature_check import FeatureMismatchError
+
+    pre = PolicyProcessorPipeline.from_pretrained(SHIPPED_ROOT / "usb", config_filename="policy_preprocessor.json")
+    obs = {f"observation.images.{c}": torch.zeros(3, 64, 64) for c in ("wrist", "front", "side")}
+    obs.update({"observation.state": torch.zeros(10), "task": "insert the usb connector into the port"})
+    with pytest.raises(FeatureMismatchError, match=r"shape \(7,\), but the robot or env gives \(10,\)"):
+        pre(obs)
+
+
+@pytest.mark.slow
+def test_the_shipped_base_drives_lerobot_eval_on_the_env(tmp_path):
+    """One base for prefflow-bench (tests/test_bench_quick.py), lerobot-rollout on the sim robot
+    (tests/test_walkthrough.py) and, here, lerobot-eval on the env."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    env = dict(os.environ, HF_HUB_OFFLINE="1", HF_LEROBOT_HOME=str(tmp_path / "home"), MUJOCO_GL="egl")
+    proc = subprocess.run([str(Path(sys.executable).parent / "lerobot-eval"), f"--policy.path={SHIPPED_ROOT / 'usb'}",
+                           "--policy.device=cpu", "--env.type=prefflow_insertion", "--env.task=usb",
+                           "--env.split=deploy", "--env.episode_length=40", "--eval.n_episodes=2",
+                           "--eval.batch_size=2", "--seed=300000", f"--output_dir={tmp_path / 'eval'}"],
+                          cwd=tmp_path, env=env, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-4000:]
+    info = json.loads((tmp_path / "eval" / "eval_info.json").read_text())
+    assert info["overall"]["n_episodes"] == 2 and "The size of tensor" not in proc.stderr

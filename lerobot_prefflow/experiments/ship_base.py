@@ -89,8 +89,10 @@ def ship(preset: Preset, task: str, workdir: Path, root: Path = SHIPPED_ROOT, ar
         shutil.rmtree(tmp)
     tmp.mkdir(parents=True)
     for path in sorted(model.iterdir()):
-        if path.is_file():
-            shutil.copy(path, tmp / path.name)
+        if path.is_dir():
+            raise ValueError(f"{model} holds a folder ({path.name}/): a shipped base is flat files only (the "
+                             "fingerprint covers files); save its processors without artifacts.")
+        shutil.copy(path, tmp / path.name)
     record = {
         "task": task,
         "command": f"prefflow-bench --preset={preset_name} --tasks={task} --stage=base --workdir=<workdir>",

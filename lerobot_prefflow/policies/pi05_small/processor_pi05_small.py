@@ -45,6 +45,11 @@ class LocalPromptTokenizerProcessorStep(TokenizerProcessorStep):
         texts = [text] if isinstance(text, str) else list(text)
         return super()._tokenize_text([tag_state_bins(t) for t in texts])
 
+    def save_artifacts(self, save_directory) -> dict[str, str]:
+        """Nothing: the tokenizer is rebuilt from code on load (LeRobot 0.7 would save it as a `tokenizer/`
+        folder that a copy of the checkpoint's files alone then misses)."""
+        return {}
+
 
 def relative_actions_step(config) -> RelativeActionsProcessorStep:
     """The relative-actions step as pi05's and pi0's pipelines build it (off unless `use_relative_actions`)."""

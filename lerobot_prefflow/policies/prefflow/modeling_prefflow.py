@@ -108,9 +108,8 @@ class PrefflowPolicy(PrefflowHubMixin, PreTrainedPolicy):
         config.validate_features()
         self.config = config
 
-        # 1. The frozen base, verified and fingerprinted.
+        # 1. The frozen base, fingerprinted (a scorer on another base is refused before its weights load), verified.
         resolved = resolve_base(config.base_path, config.base_revision)
-        base = load_frozen_base(resolved, device=config.device)
         fingerprint = fingerprint_weights(resolved.path / BASE_WEIGHTS)
         if config.base_fingerprint is None:
             config.base_fingerprint = fingerprint
@@ -120,6 +119,7 @@ class PrefflowPolicy(PrefflowHubMixin, PreTrainedPolicy):
             if not config.allow_base_mismatch:
                 raise BaseResolutionError(message)
             logger.warning("%s Continuing because allow_base_mismatch=true.", message)
+        base = load_frozen_base(resolved, device=config.device)
         object.__setattr__(self, "_frozen_base", base)  # not a submodule: no parameters, no state_dict entries
         self.backbone = as_noise_at_1(make_backbone(base, config.feature_source))  # euler_integrate's time
 
@@ -307,11 +307,10 @@ class PrefflowPolicy(PrefflowHubMixin, PreTrainedPolicy):
             scored.preferred_scores, scored.rejected_scores = scores.chunk(2)
             scored.preferred_grads, scored.rejected_grads = grads.chunk(2)
             if cfg.lambda_cross_state > 0:
-                # prefflow-pairs writes one dataset episode per takeover episode (anchors: one per demo), and
-                # LeRobot's preprocessor keeps `episode_index` (its own `prefflow.*` columns it drops)
+                # one pairs-dataset episode per takeover episode; the preprocessor keeps `episode_index` only
                 if "episode_index" not in batch:
-                    raise KeyError("prefflow: lambda_cross_state > 0 needs the batch's `episode_index` (LeRobot's "
-                                   "dataset adds it); train with lerobot-train on a `prefflow-pairs` dataset.")
+                    raise KeyError("prefflow: lambda_cross_state > 0 needs the batch's `episode_index`; train with "
+                                   "lerobot-train on a `prefflow-pairs` dataset.")
                 partner, found = other_episode_partner(batch["episode_index"].reshape(-1)[pairs].to(h.device))
                 if found.any():
                     other, _ = score_and_gradient(self.scorer, ctx[found], mask[found], h[partner[found]],
@@ -355,10 +354,9 @@ class PrefflowPolicy(PrefflowHubMixin, PreTrainedPolicy):
             zero_loss = zero_gradient_loss(scored.noisy_anchor_grads)
             metrics.add_anchors(noisy_grads=scored.noisy_anchor_grads)
         loss = total_preference_loss(pref_loss, cap_loss, zero_loss, cfg.lambda_cap, cfg.lambda_zero)
-        cross_loss = scored.zero
-        if scored.own_scores is not None:
-            cross_loss = cross_state_loss(scored.own_scores, scored.other_scores, cfg.temperature)
-            loss = loss + cfg.lambda_cross_state * cross_loss
+        cross_loss = scored.zero if scored.own_scores is None else \
+            cross_state_loss(scored.own_scores, scored.other_scores, cfg.temperature)
+        loss = loss + cfg.lambda_cross_state * cross_loss
         role = batch[ROLE].reshape(-1)
         logs: dict[str, float] = {"n_pairs": float((role == ROLE_PAIR).sum()),
                                   "n_anchors": float((role == ROLE_ANCHOR).sum())}

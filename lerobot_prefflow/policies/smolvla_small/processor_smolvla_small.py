@@ -23,6 +23,10 @@ class SmolVLASmallTokenizerProcessorStep(TokenizerProcessorStep):
             self.tokenizer, self.tokenizer_name = build_tokenizer(), None
         super().__post_init__()
 
+    def save_artifacts(self, save_directory) -> dict[str, str]:
+        """Nothing: the tokenizer is rebuilt from code on load (see pi05_small's tokenizer step)."""
+        return {}
+
 
 def make_smolvla_small_pre_post_processors(config: SmolVLASmallConfig, dataset_stats=None):
     """SmolVLA's pre/post-processors with `SmolVLASmallTokenizerProcessorStep` in place of its tokenizer step."""
