@@ -94,9 +94,9 @@ def test_imports_point_one_way():
 # since the policy applies them; the house's third pass moves it out of the product.
 LAYERS = [
     {"atomic", "extras", "package_data", "quiet", "losses", "guidance_schedule"},
-    {"backbones", "metrics", "scoring", "scorer", "feature_cache"},
+    {"backbones", "metrics", "scoring", "scorer", "feature_cache", "inversion"},
     {"base", "guidance"},
-    {"data", "hub"},
+    {"data", "hub", "tuning"},
     {"policies", "controls"},
     {"sim"},
     {"experiments"},
@@ -187,5 +187,5 @@ def test_the_wheel_carries_cards_configs_shipped_bases_and_entry_points(tmp_path
     assert "lerobot_prefflow/py.typed" in names and "lerobot_policy_prefflow/__init__.py" in names
     (entry_points,) = [n for n in names if n.endswith("entry_points.txt")]
     text = zipfile.ZipFile(wheel).read(entry_points).decode()
-    for script in ("prefflow-pairs", "prefflow-push", "prefflow-sim", "prefflow-bench"):
+    for script in ("prefflow-pairs", "prefflow-push", "prefflow-sim", "prefflow-bench", "prefflow-tune"):
         assert f"{script} = lerobot_prefflow.scripts." in text

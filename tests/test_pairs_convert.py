@@ -294,7 +294,7 @@ def test_no_intervention_key_lists_the_columns(data, tmp_path):
 
 def test_no_complete_window_prints_histogram_and_k(data, tmp_path):
     code, err = run_cli(args(data, tmp_path / "o", "--scored_steps=14"))
-    assert code == 2 and "K=14" in err and "len" in err and "(<K: no window)" in err
+    assert code == 2 and "K=14" in err and "len" in err and "(< 14 frames: no window)" in err
     assert not (tmp_path / "o").exists() and not (tmp_path / ".o.prefflow-work").exists()
 
 

@@ -67,7 +67,9 @@ def test_pair_seed_depends_only_on_seed_episode_frame():
 
 def test_histogram_marks_k():
     text = format_histogram([1, 5, 9, 10, 12, 40], scored_steps=10)
-    assert "(<K: no window)" in text and "(≥K: has windows)" in text
+    assert "(< 10 frames: no window)" in text and "(≥ 10 frames: has windows)" in text
+    # with --scored_offset=1 a window needs 11 frames, and the label says 11, not "K"
+    assert "(< 11 frames: no window)" in format_histogram([10, 11], scored_steps=11)
     lines = text.splitlines()
     assert sum(int(line.split()[-1]) for line in lines) == 6
 

@@ -3,7 +3,8 @@
     prefflow-pairs --takeovers.repo_id=<user/rollout_x> [--takeovers.root=DIR] \\
         --demos.repo_id=<user/demos> [--demos.root=DIR] \\
         --policy.path=<the frozen pi05 the takeovers were recorded with> \\
-        --output.repo_id=<user/pairs_x> [--output.root=DIR] [--output.push_to_hub=true] [--scored_steps=10] [--seed=0]
+        --output.repo_id=<user/pairs_x> [--output.root=DIR] [--output.push_to_hub=true] [--scored_steps=10] [--seed=0] \\
+        [--holdout_fraction=0.2 [--holdout_seed=0]]   # + <output.root>_holdout: whole held-out episodes (split.py)
 
 Several processes (`accelerate launch [--cpu] --num_processes N -m lerobot_prefflow.scripts.prefflow_pairs ...`)
 each sample the robot chunks of a shard of the takeover episodes; the main process then writes the one output
@@ -29,6 +30,7 @@ from .distributed import Distributed
 from .pairs_config import PairsConfig, PairsError, output_paths, validate_args
 from .plan import make_plan
 from .segments import find_cuts
+from .split import holdout_location, split_plan
 from .sources import Source
 from .windows import format_histogram
 from .work import WORK_FORMAT, open_work_folder, output_lock, sample_units
@@ -53,10 +55,11 @@ def summary_table(stats: dict, scored_steps: int, scored_offset: int = 0) -> str
         ("demo episodes", stats["demo_episodes"]),
         ("anchors written", stats.get("anchors_written", stats["anchors"])),
         ("output episodes", stats.get("output_episodes", "-")),
-        ("skipped: segments shorter than K", f"{stats['segments_shorter_than_k']} "
-                                              f"({stats['frames_in_short_segments']} frames)"),
+        (f"skipped: segments shorter than {scored_offset + scored_steps} frames",
+         f"{stats['segments_shorter_than_k']} ({stats['frames_in_short_segments']} frames)"),
         ("skipped: episodes without takeover", stats["episodes_without_takeover"]),
-        ("skipped: demo episodes shorter than K", stats["demo_episodes_shorter_than_k"]),
+        (f"skipped: demo episodes shorter than {scored_offset + scored_steps} frames",
+         stats["demo_episodes_shorter_than_k"]),
     ]
     if "windows_sampled" in stats:
         rate = f", {stats['windows_per_s']:.1f} windows/s" if stats["windows_sampled"] else ""
@@ -88,6 +91,16 @@ def _check_output_location(cfg: PairsConfig, root: Path, work: Path, inputs: Seq
     return False
 
 
+def _check_holdout_location(cfg: PairsConfig, holdout: Path, inputs: Sequence[Path], resuming: bool) -> None:
+    for src in inputs:
+        if holdout == src or src in holdout.parents or holdout in src.parents:
+            raise PairsError(f"The held-out output {holdout} (`<output.root>_holdout`) overlaps the input dataset "
+                             f"{src}; choose another `--output.root`.")
+    if holdout.exists() and not (cfg.overwrite or resuming):
+        raise PairsError(f"The held-out output {holdout} already exists. Pass `--overwrite=true` to replace it, or "
+                         "choose another `--output.root`.")
+
+
 def run(cfg: PairsConfig) -> dict:
     validate_args(cfg)
     dist = Distributed()
@@ -102,9 +115,15 @@ def _convert(cfg: PairsConfig, dist: Distributed, root: Path, work: Path) -> dic
                        read_states=cfg.takeovers.max_state_step is not None)
     demos = Source(cfg.demos, "demo") if cfg.demos.repo_id else None
     inputs = [takeovers.root] + ([demos.root] if demos else [])
+    holdout_root, holdout_repo_id = holdout_location(root, cfg.output.repo_id)
     if _check_output_location(cfg, root.resolve(), work, [p.resolve() for p in inputs]):
+        if cfg.holdout_fraction > 0 and not (holdout_root / "meta" / "info.json").is_file():
+            raise PairsError(f"{root} is complete but has no held-out dataset {holdout_root}; convert again with "
+                             "`--overwrite=true --holdout_fraction=...`.")
         print(f"{root} is already complete; nothing to resume.")
         return {"output": str(root), "already_complete": True}
+    if cfg.holdout_fraction > 0:
+        _check_holdout_location(cfg, holdout_root.resolve(), [p.resolve() for p in inputs], cfg.resume)
 
     t = cfg.takeovers
     cuts, join_counts = find_cuts(takeovers, t.segments_file, t.max_state_step, t.state_step_dims,
@@ -121,6 +140,14 @@ def _convert(cfg: PairsConfig, dist: Distributed, root: Path, work: Path) -> dic
             f"{format_histogram(plan.stats['segment_lengths'], span)}\n"
             "Lower `--scored_steps` (and train with the same `--policy.scored_steps`) or record longer takeovers."
         )
+
+    split = None
+    if cfg.holdout_fraction > 0:
+        if len(plan.units) < 2:
+            raise PairsError(f"`--holdout_fraction={cfg.holdout_fraction}` holds out whole takeover episodes, but only "
+                             f"{len(plan.units)} episode has windows; record more takeover episodes or convert "
+                             "without a held-out set (`--holdout_fraction=0`).")
+        split = split_plan(plan, cfg.holdout_fraction, cfg.holdout_seed)
 
     # The first and last frame each episode contributes, decoded before the base is loaded: a missing or damaged
     # camera file stops the run here, naming episode, frame and file (values, flags and files were checked on open).
@@ -171,25 +198,57 @@ def _convert(cfg: PairsConfig, dist: Distributed, root: Path, work: Path) -> dic
         return {"rank": dist.rank, **timing}
 
     del sampler
-    dest = write_output(cfg, takeovers, demos, plan, work, cameras, base["action_dim"], progress)
     use_videos = use_videos_for(cfg, takeovers, cameras)
-    n_out = len(plan.units) + len(plan.anchors)
-    (dest / "README.md").write_text(render_card(card_values(cfg, takeovers, demos, plan, base, use_videos, n_out)))
-    stats = dict(plan.stats)
-    stats.update({"pairs_written": stats["windows"], "anchors_written": stats["anchors"], "output_episodes": n_out})
-    stats["windows_sampled"], stats["sampling_s"] = timing["windows_sampled"], timing["sampling_s"]
-    stats["windows_per_s"] = timing["windows_sampled"] / max(timing["sampling_s"], 1e-9)
-    (dest / "meta" / "prefflow_pairs.json").write_text(json.dumps(
-        {"plan_id": plan_id, "plan": plan_record, "base": base,
-         "stats": {k: v for k, v in stats.items() if k != "segment_lengths"}}, indent=1, default=str))
+
+    def finish(side_plan, name: str, repo_id: str, split_side: str | None) -> tuple[Path, dict]:
+        """Write one dataset (its frames, card and meta) inside the work folder."""
+        dest = write_output(cfg, takeovers, demos, side_plan, work, cameras, base["action_dim"], progress, name,
+                            repo_id)
+        n_out = len(side_plan.units) + len(side_plan.anchors)
+        values = card_values(cfg, takeovers, demos, side_plan, base, use_videos, n_out)
+        (dest / "README.md").write_text(render_card({**values, "repo_id": repo_id}))
+        side_stats = dict(side_plan.stats)
+        side_stats.update({"pairs_written": side_stats["windows"], "anchors_written": side_stats["anchors"],
+                           "output_episodes": n_out})
+        side_stats["windows_sampled"], side_stats["sampling_s"] = timing["windows_sampled"], timing["sampling_s"]
+        side_stats["windows_per_s"] = timing["windows_sampled"] / max(timing["sampling_s"], 1e-9)
+        meta = {"plan_id": plan_id, "plan": plan_record, "base": base,
+                "stats": {k: v for k, v in side_stats.items() if k != "segment_lengths"}}
+        if split_side is not None:
+            meta["split"] = {**split[2], "side": split_side, "train_repo_id": cfg.output.repo_id,
+                             "holdout_repo_id": holdout_repo_id, "train_root": str(root),
+                             "holdout_root": str(holdout_root)}
+        (dest / "meta" / "prefflow_pairs.json").write_text(json.dumps(meta, indent=1, default=str))
+        return dest, side_stats
+
+    if split is None:
+        dest, stats = finish(plan, "dataset", cfg.output.repo_id, None)
+    else:
+        dest, stats = finish(split[0], "dataset", cfg.output.repo_id, "train")
+        holdout_dest, holdout_stats = finish(split[1], "dataset_holdout", holdout_repo_id, "holdout")
+        # The held-out side moves first: the training output (with no work folder left) is what marks a finished
+        # conversion, so a kill between the two moves leaves a conversion that `--resume` completes.
+        replace_folder(holdout_dest, holdout_root)
     replace_folder(dest, root)
     shutil.rmtree(work, ignore_errors=True)
-    url = None
+    url = holdout_url = None
     if cfg.output.push_to_hub:
         url = push_dataset(root, cfg.output.repo_id, cfg.output.private)
-    print(summary_table(stats, cfg.scored_steps, cfg.scored_offset))
+        if split is not None:
+            holdout_url = push_dataset(holdout_root, holdout_repo_id, cfg.output.private)
+    # the table counts every window of the conversion; "pairs written" those of the training side
+    print(summary_table({**stats, "windows": plan.stats["windows"]}, cfg.scored_steps, cfg.scored_offset))
     print(f"pairs dataset: {root}" + (f"  (pushed to {url})" if url else ""))
+    if split is not None:
+        held = split[2]["holdout"]
+        print(f"held-out pairs dataset: {holdout_root}" + (f"  (pushed to {holdout_url})" if holdout_url else "")
+              + f"  ({holdout_stats['windows']} pairs from takeover episodes {held['takeover_episodes']}, "
+              f"{holdout_stats['anchors']} anchors from demo episodes {held['demo_episodes']}); tune with "
+              f"`prefflow-tune --policy.path=<trained scorer> --holdout.root={holdout_root}`")
     print(f"train: lerobot-train --policy.type=prefflow --policy.base_path={cfg.policy.path} "
           f"--dataset.repo_id={cfg.output.repo_id} --dataset.root={root} --policy.scored_steps={cfg.scored_steps} "
           f"--policy.scored_offset={cfg.scored_offset} ...")
-    return {"output": str(root), "stats": stats, "url": url, **timing}
+    result = {"output": str(root), "stats": stats, "url": url, **timing}
+    if split is not None:
+        result.update(holdout=str(holdout_root), holdout_stats=holdout_stats, split=split[2])
+    return result

@@ -85,6 +85,12 @@ class PairsConfig:
     stride: int = 1
     # Base seed of the robot chunks' noise; each pair's seed derives from (seed, episode, frame).
     seed: int = 0
+    # Put the windows of a seeded random share of the takeover episodes (and the anchors of the same share of the
+    # demo episodes) into a second dataset, `<output.root>_holdout` (repo id `<output.repo_id>_holdout`), for
+    # `prefflow-tune`. 0: no held-out dataset. Split by episode (data/split.py); both sides' episodes are recorded
+    # in each dataset's meta/prefflow_pairs.json.
+    holdout_fraction: float = 0.0
+    holdout_seed: int = 0
     # Continue an interrupted conversion (finished episodes are kept in the work folder).
     resume: bool = False
     # Replace an existing output (and discard an interrupted conversion's work folder).
@@ -111,6 +117,9 @@ def validate_args(cfg: PairsConfig) -> None:
                          f"{cfg.takeovers.max_state_step}.")
     if cfg.takeovers.segments_file and not Path(cfg.takeovers.segments_file).is_file():
         raise PairsError(f"`--takeovers.segments_file={cfg.takeovers.segments_file}` does not exist.")
+    if not 0.0 <= cfg.holdout_fraction < 1.0:
+        raise PairsError(f"`--holdout_fraction` is the share of takeover episodes held out, in [0, 1); got "
+                         f"{cfg.holdout_fraction}.")
     if cfg.resume and cfg.overwrite:
         raise PairsError("Pass either `--resume` (continue) or `--overwrite` (start over), not both.")
 

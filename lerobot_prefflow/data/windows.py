@@ -103,7 +103,9 @@ def length_histogram(lengths: Iterable[int], scored_steps: int) -> list[tuple[st
     for i, lo in enumerate(edges):
         hi = edges[i + 1] - 1 if i + 1 < len(edges) else None
         label = f"{lo}" if hi == lo else (f"{lo}-{hi}" if hi is not None else f"≥{lo}")
-        mark = "  (≥K: has windows)" if lo >= scored_steps else "  (<K: no window)"
+        # `scored_steps` here is the frames a window needs (K, or offset + K): say the number, not "K"
+        mark = f"  (≥ {scored_steps} frames: has windows)" if lo >= scored_steps else \
+            f"  (< {scored_steps} frames: no window)"
         if counts[lo]:
             rows.append((label + mark, counts[lo]))
     return rows

@@ -112,21 +112,23 @@ def _single_frame_stats_fix():
 
 
 def write_output(cfg: PairsConfig, takeovers: Source, demos: Source | None, plan: Plan, work: Path, cameras,
-                 action_dim: int, progress: bool) -> Path:
+                 action_dim: int, progress: bool, name: str = "dataset", repo_id: str | None = None) -> Path:
+    """Build the dataset of `plan` in `work/<name>` (the held-out side: another name and repo id)."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
     from tqdm import tqdm
 
     use_videos = use_videos_for(cfg, takeovers, cameras)
     features = output_features(takeovers, cameras, cfg.scored_steps, action_dim, use_videos)
-    dest = work / "dataset"
+    dest = work / name
     if dest.exists():
         shutil.rmtree(dest)  # a merge that was interrupted: rebuilt from the per-episode results
     if use_videos:
         quiet_video_encoders()
-    ds = LeRobotDataset.create(cfg.output.repo_id, takeovers.fps, features, root=dest,
+    ds = LeRobotDataset.create(repo_id or cfg.output.repo_id, takeovers.fps, features, root=dest,
                                robot_type=takeovers.meta.robot_type, use_videos=use_videos)
     total = plan.stats["windows"] + plan.stats["anchors"]
-    bar = tqdm(total=total, desc="writing pairs dataset", unit="frame", disable=not progress, dynamic_ncols=True)
+    desc = "writing pairs dataset" if name == "dataset" else f"writing {name.removeprefix('dataset_')} pairs"
+    bar = tqdm(total=total, desc=desc, unit="frame", disable=not progress, dynamic_ncols=True)
     by_episode = {ep.episode: ep for ep in takeovers.episodes}
     with _single_frame_stats_fix():
         try:

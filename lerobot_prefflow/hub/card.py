@@ -47,6 +47,50 @@ def normalise_results(results: Any) -> dict | None:
     return {"description": results.get("description"), "columns": columns, "rows": rows}
 
 
+def _fmt(value, spec: str = ".3f") -> str:
+    return "n/a" if value is None else format(value, spec)
+
+
+def tuning_context(tuning: Any) -> dict | None:
+    """The card's view of a `tuning.json` (prefflow-tune, lerobot_prefflow/tuning/): the choice, the rule, one
+    row per candidate and the safety view of the choice, formatted. A path, a dict or None."""
+    if tuning is None:
+        return None
+    if isinstance(tuning, (str, Path)):
+        tuning = json.loads(Path(tuning).read_text())
+    holdout, choice, safety = tuning.get("holdout") or {}, tuning.get("choice") or {}, tuning.get("safety") or {}
+    checks = tuning.get("checks") or {}
+    rows = []
+    for c in tuning.get("candidates") or []:
+        rows.append({"label": c.get("label"), "gap_closed": _fmt(c.get("gap_closed_mean")),
+                     "overshoot": _fmt(c.get("overshoot_mean")), "drift": _fmt(c.get("drift_mean")),
+                     "anchor_move": _fmt(c.get("anchor_move_mean"), ".4g"),
+                     "clip_share": _fmt((c.get("safety") or {}).get("clip_share")),
+                     "feasible": "yes" if c.get("feasible") else "no: " + "; ".join(c.get("violations") or []),
+                     "chosen": c.get("label") == choice.get("label")})
+    dims = [{"dim": f"{d['dim']}" + (f" ({d['name']})" if d.get("name") else ""), "p50": _fmt(d.get("p50"), ".4g"),
+             "p90": _fmt(d.get("p90"), ".4g"), "max": _fmt(d.get("max"), ".4g")} for d in safety.get("per_dim") or []]
+    largest = safety.get("largest_move")
+    pairs = tuning.get("heldout_pair_metrics") or {}
+    clip = safety.get("clip_share")
+    return {
+        "choice": choice.get("label"), "guidance_weight": choice.get("guidance_weight"),
+        "guidance_schedule": choice.get("guidance_schedule"), "rule": (tuning.get("rule") or {}).get("text"),
+        "holdout_repo_id": holdout.get("repo_id"), "takeover_episodes": holdout.get("takeover_episodes"),
+        "windows": holdout.get("windows_evaluated"), "anchors": holdout.get("anchors_evaluated"),
+        "window_gap": _fmt(holdout.get("median_window_gap"), ".4g"),
+        "pair_accuracy": _fmt(pairs.get("pair_accuracy")), "bt_loss": _fmt(pairs.get("bt_loss"), ".4f"),
+        "n_pairs": pairs.get("n_pairs"), "rows": rows, "dims": dims,
+        "clip_share": "n/a" if clip is None else f"{clip:.1%}", "capped": safety.get("capped", True),
+        "max_guidance_norm": checks.get("max_guidance_norm"),
+        "guided": bool(choice.get("guidance_weight")),
+        "overlap_checked": bool((checks.get("overlap") or {}).get("checked")),
+        "largest": None if not largest else (f"{largest['value']:.4g} (dim {largest['dim']}, chunk step "
+                                             f"{largest['chunk_step']}, {largest['role']} of episode "
+                                             f"{largest['episode']} frame {largest['frame']})"),
+    }
+
+
 def render_model_card(
     config,
     *,
@@ -58,8 +102,10 @@ def render_model_card(
     results: Any = None,
     scorer_file: str | Path | None = None,
     base_type: str | None = None,
+    tuning: Any = None,
 ):
-    """Our model card (a `huggingface_hub.ModelCard`) from `hub_cards/scorer_model_card.md`."""
+    """Our model card (a `huggingface_hub.ModelCard`) from `hub_cards/scorer_model_card.md`; `tuning`: the
+    checkpoint's `tuning.json` (path or dict), shown as held-out metrics, chosen settings and safety view."""
     from huggingface_hub import ModelCard, ModelCardData
 
     base_reference = config.base_path
@@ -102,6 +148,7 @@ def render_model_card(
         results=normalise_results(results),
         scorer_size=scorer_size,
         scorer_params=scorer_params,
+        tuning=tuning_context(tuning),
     )
 
 
