@@ -66,6 +66,7 @@ def aggregate(preset: Preset, per_task: dict[str, dict]) -> dict:
         "validation_sweeps": {t: per_task[t].get("validation_sweep") for t in tasks},
         "constant_correction": {t: per_task[t].get("constant_correction") for t in tasks},
         "bc_choice": {t: per_task[t].get("bc_choice") for t in tasks},
+        "tuning": {t: per_task[t].get("tuning") for t in tasks},
         "posthoc_lambda": {t: per_task[t].get("posthoc_lambda") for t in tasks},
         "data_curve": {"sizes": sizes, "mean_success": curve}, "grad_norms": grad,
         "latency": first.get("latency", {}), "latency_task": tasks[0],

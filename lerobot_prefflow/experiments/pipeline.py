@@ -16,6 +16,7 @@ import logging
 import math
 import os
 import re
+import shutil
 import subprocess
 import sys
 import time
@@ -52,6 +53,9 @@ SCORER_VARIANTS: dict[str, dict] = {
     "temporal_sa": {"temporal_self_attention": True},
     "random_labels": {"label_flip_fraction": 0.5},
     "prefix_embeddings": {"feature_source": "prefix_embeddings"},
+    "prefix_both": {"feature_source": "prefix_both"},
+    # an extension of the paper's objective: another takeover episode's human chunk as a negative at each state
+    "cross_state": {"lambda_cross_state": 1.0},
 }
 
 
@@ -220,7 +224,8 @@ class Benchmark:
         return self._stage(f"{name}:{task}", self._task_dir(task) / name, inputs, build)
 
     # 4. ---------------------------------------------------------------------------------------------------
-    def pairs(self, task: str, base: StageResult, takeovers: StageResult, demos: StageResult) -> StageResult:
+    def pairs(self, task: str, base: StageResult, takeovers: StageResult, demos: StageResult,
+              name: str = "pairs") -> StageResult:
         inputs = {"base": base.key, "takeovers": takeovers.key, "demos": demos.key, "k": 10}
 
         def build(tmp: Path) -> dict:
@@ -228,16 +233,62 @@ class Benchmark:
             _run([str(BIN / "prefflow-pairs"), f"--takeovers.repo_id=local/takeovers_{task}",
                   f"--takeovers.root={takeovers.path / 'dataset'}", f"--demos.repo_id=local/demos_{task}",
                   f"--demos.root={demos.path / 'dataset'}", f"--policy.path={base.path / 'model'}",
-                  f"--output.repo_id=local/pairs_{task}", f"--output.root={out}"], tmp / "pairs.log")
+                  f"--output.repo_id=local/{name}_{task}", f"--output.root={out}"], tmp / "pairs.log")
             return _pairs_counts(out)
 
-        return self._stage(f"pairs:{task}", self._task_dir(task) / "pairs", inputs, build)
+        return self._stage(f"{name}:{task}", self._task_dir(task) / name, inputs, build)
+
+    def rank_features(self, task: str, scorers: dict[str, StageResult], heldout: StageResult,
+                      seed: int) -> StageResult:
+        """`prefflow-tune --rank_features`: the scorers (one per feature source) ranked by Bradley–Terry loss on
+        held-out pairs; `info["best"]` names the variant with the lowest loss. No rollout."""
+        inputs = {"scorers": {v: r.key for v, r in scorers.items()}, "heldout": heldout.key}
+
+        def build(tmp: Path) -> dict:
+            from lerobot_prefflow.scripts.prefflow_tune import build_parser, run
+
+            by_path = {str((r.path / "model").resolve()): v for v, r in scorers.items()}
+            args = build_parser().parse_args([*(f"--policy.path={path}" for path in by_path), "--rank_features",
+                                              f"--holdout.root={heldout.path / 'dataset'}", "--progress=false",
+                                              "--policy.device=cpu"])
+            ranking = [{**r, "variant": by_path[r["scorer"]]} for r in run(args)["ranking"]]
+            (tmp / "ranking.json").write_text(json.dumps(ranking, indent=2, default=str))
+            return {"best": ranking[0]["variant"],
+                    "ranking": [{k: r[k] for k in ("variant", "feature_source", "pair_accuracy", "bt_loss")}
+                                for r in ranking]}
+
+        return self._stage(f"rank:{task}:s{seed}", self._task_dir(task) / "tuned" / f"rank_s{seed}", inputs, build)
+
+    def tune(self, task: str, scorer: StageResult, heldout: StageResult, label: str, seed: int,
+             schedules: tuple[str, ...] = ("constant",)) -> StageResult:
+        """`prefflow-tune --write` on a copy of `scorer`'s checkpoint with the held-out pairs: λ (and the
+        schedule) chosen from takeovers the scorer never trained on, no rollout; `model` is that copy, whose config
+        holds the choice, so it deploys as a user's would with no flag."""
+        p = self.preset
+        lambdas = ",".join(f"{lam:g}" for lam in p.guidance_grid)
+        inputs = {"scorer": scorer.key, "heldout": heldout.key, "lambdas": lambdas, "schedules": list(schedules)}
+
+        def build(tmp: Path) -> dict:
+            model = tmp / "model"
+            shutil.copytree((scorer.path / "model").resolve(), model)
+            _run([str(BIN / "prefflow-tune"), f"--policy.path={model}", f"--holdout.root={heldout.path / 'dataset'}",
+                  f"--lambdas={lambdas}", f"--schedules={','.join(schedules)}", "--write", "--progress=false",
+                  "--policy.device=cpu"], tmp / "tune.log")
+            record = json.loads((model / "tuning.json").read_text())
+            config = json.loads((model / "config.json").read_text())
+            return {"guidance_weight": config["guidance_weight"], "guidance_schedule": config["guidance_schedule"],
+                    "record": record.get("choice", record.get("chosen"))}
+
+        return self._stage(f"tune:{task}:{label}:s{seed}", self._task_dir(task) / "tuned" / f"{label}_s{seed}",
+                           inputs, build)
 
     # 5. ---------------------------------------------------------------------------------------------------
     def scorer(self, task: str, base: StageResult, pairs: StageResult, variant: str, seed: int,
-               episodes: list[int] | None = None, label: str | None = None) -> StageResult:
+               episodes: list[int] | None = None, label: str | None = None,
+               overrides: dict | None = None) -> StageResult:
+        """A scorer trained with `SCORER_VARIANTS[variant]`'s overrides (or `overrides`, named `variant`)."""
         p = self.preset
-        overrides = SCORER_VARIANTS[variant]
+        overrides = SCORER_VARIANTS[variant] if overrides is None else overrides
         label = label or variant
         inputs = {"base": base.key, "pairs": pairs.key, "variant": overrides, "steps": p.scorer_steps,
                   "batch": p.scorer_batch, "seed": seed, "episodes": episodes, "config": _file_hash(SCORER_CONFIG)}
@@ -291,6 +342,24 @@ class Benchmark:
         suffix = "" if lr is None else f"_lr{lr:g}"
         return self._stage(f"bc:{task}:s{seed}{suffix}",
                            self._task_dir(task) / "baselines" / f"interv_bc_s{seed}{suffix}", inputs, build)
+
+    def flowdagger(self, task: str, base: StageResult, pairs: StageResult, seed: int) -> StageResult:
+        """The FlowDAgger baseline (policies/flowdagger): a steering network trained on the pairs' human chunks,
+        inverted through the frozen base's sampler; the same takeovers, steps and batch as the scorer."""
+        p = self.preset
+        inputs = {"base": base.key, "pairs": pairs.key, "steps": p.scorer_steps, "batch": p.scorer_batch,
+                  "seed": seed, "policy": "flowdagger"}
+
+        def build(tmp: Path) -> dict:
+            ckpt = lerobot_train(tmp, pairs.path / "dataset", p.scorer_steps, p.scorer_batch,
+                                 ["--policy.type=flowdagger", f"--policy.base_path={(base.path / 'model').resolve()}"],
+                                 seed, "train_flowdagger", threads=SCORER_THREADS)
+            (tmp / "model").symlink_to(ckpt.relative_to(tmp))
+            return {"checkpoint": str(ckpt.relative_to(tmp)),
+                    "final_metrics": _last_metrics(tmp / "train_flowdagger.log")}
+
+        return self._stage(f"flowdagger:{task}:s{seed}", self._task_dir(task) / "baselines" / f"flowdagger_s{seed}",
+                           inputs, build)
 
     def rollouts(self, task: str, base: StageResult) -> list[tuple[StageResult, list[int]]]:
         """Frozen-base rollouts in waves until `failed_rollouts` of them have failed, or the cap is reached.

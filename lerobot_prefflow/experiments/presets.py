@@ -59,6 +59,16 @@ class Preset:
     scorer_variants: bool = False
     # λ grids (PreferenceFlow, QGF, the post-hoc step) grow by doubling while their largest λ is the best.
     extend_lambda_grid: bool = False
+    # Tuning without a robot (prefflow-tune): this many extra takeover episodes (their own seeds), converted to
+    # held-out pairs the scorer never sees; λ is chosen on them offline and deployed beside the rollout-chosen λ.
+    tune_episodes: int = 0
+    # The feature sources PreferenceFlow's scorer may read, ranked on those held-out pairs (Bradley–Terry loss);
+    # the best one is "PreferenceFlow" in every table. Empty: the default source only.
+    feature_sources: tuple[str, ...] = ()
+    # FlowDAgger (policies/flowdagger) with its steering weight α chosen on validation from this grid.
+    flowdagger_alphas: tuple[float, ...] = ()
+    # The cross-state objective (an extension of the paper's; `lambda_cross_state`) as its own row.
+    cross_state_row: bool = False
     # The seed range (sim/seeds.py) of the reported evaluations; `final` only for the final Table I.
     eval_seeds: str = "evaluation"
     # Minutes a run from nothing took on 2 CPU cores (the console's ETA); None: unknown.
@@ -135,4 +145,7 @@ PRESETS["table1"] = Preset(**{**PRESETS["paper"].to_dict(), "name": "table1", "d
                               "shipped_base": True, "controls": True, "ablations": False, "scorer_variants": True,
                               "data_sizes": (0, 50), "eval_seeds": "final", "bc_lrs": (1e-4, 3e-4),
                               "bc_steps_grid": (200, 400), "bc_mix_demos": True, "extend_lambda_grid": True,
+                              "tune_episodes": 20,
+                              "feature_sources": ("prefix_hidden_states", "prefix_embeddings", "prefix_both"),
+                              "flowdagger_alphas": (0.25, 0.5, 0.75, 1.0), "cross_state_row": True,
                               "expected_minutes": None})

@@ -58,6 +58,27 @@ def choose_bc(bench: Benchmark, task: str, bcs: dict) -> tuple[tuple, dict]:
     return (best[3], best[4]), sweep
 
 
+ABLATION_VARIANTS = ("full", "no_cap", "no_zero", "pref_only", "temporal_sa", "random_labels", "prefix_embeddings")
+SOURCE_VARIANTS = {"prefix_hidden_states": "full", "prefix_embeddings": "prefix_embeddings",
+                   "prefix_both": "prefix_both"}
+TUNE_SEED_OFFSET = 80_000  # the held-out takeovers' seeds, within the takeovers range (QGF's rollouts: 50 000)
+
+
+def tune_offline(bench: Benchmark, task: str, heldout, scorer, seed: int, lam: float, sweep: dict,
+                 report) -> dict:
+    """λ chosen by prefflow-tune on held-out takeovers against λ chosen by validation rollouts, both deployed."""
+    tuned = bench.tune(task, scorer, heldout, "full", seed)
+    offline = tuned.info["guidance_weight"]
+    if offline == lam and tuned.info["guidance_schedule"] == "constant":
+        # the same λ as the rollout pick: the same deployment (same scorer, λ, seeds), so its row is reused
+        bench_rows = None
+    else:
+        bench_rows = report("prefflow_offline", tuned)
+    return {"offline_lambda": offline, "offline_schedule": tuned.info["guidance_schedule"], "rollout_lambda": lam,
+            "validation_success_of_offline": sweep.get(offline), "validation_sweep": sweep,
+            "same_as_rollout_pick": bench_rows is None, "heldout_pairs": heldout.info.get("pairs")}
+
+
 def run_task(bench: Benchmark, task: str, until: str, measure_latency_now: bool = True) -> dict:
     p = bench.preset
     seed = p.training_seeds[0]
@@ -81,8 +102,26 @@ def run_task(bench: Benchmark, task: str, until: str, measure_latency_now: bool 
     out["data"].update(pairs=pairs.info.get("pairs"), anchors=pairs.info.get("anchors"))
     if until == "pairs":
         return out
-    variants = SCORER_VARIANTS if p.ablations else {"full": SCORER_VARIANTS["full"]}
+    variants = ABLATION_VARIANTS if p.ablations else ("full",)
+    variants += tuple(SOURCE_VARIANTS[fs] for fs in p.feature_sources if SOURCE_VARIANTS[fs] not in variants)
     scorers = {v: bench.scorer(task, base, pairs, v, seed) for v in variants}
+    heldout = None
+    if p.tune_episodes:  # held-out takeovers (their own seeds): pairs no scorer trains on
+        tune_takeovers = bench.takeovers(task, base, n_episodes=p.tune_episodes, name="takeovers_tune",
+                                         seed_offset=TUNE_SEED_OFFSET)
+        heldout = bench.pairs(task, base, tune_takeovers, demos, name="pairs_tune")
+    if len(p.feature_sources) > 1:
+        if heldout is None:
+            raise ValueError("choosing the feature source offline needs held-out takeovers: set tune_episodes")
+        ranked = bench.rank_features(task, {SOURCE_VARIANTS[fs]: scorers[SOURCE_VARIANTS[fs]]
+                                            for fs in p.feature_sources}, heldout, seed)
+        out["feature_ranking"] = ranked.info
+        scorers["default_source"], scorers["full"] = scorers["full"], scorers[ranked.info["best"]]
+    if p.cross_state_row:  # the extension, on the chosen feature source
+        source = (SCORER_VARIANTS[out["feature_ranking"]["best"]] if "feature_ranking" in out else {})
+        scorers["cross_state"] = bench.scorer(task, base, pairs, "cross_state", seed,
+                                              overrides={**source, **SCORER_VARIANTS["cross_state"]},
+                                              label="cross_state")
     subsets = {}
     for n in p.data_sizes:
         if 0 < n < p.takeover_episodes:
@@ -129,6 +168,21 @@ def run_task(bench: Benchmark, task: str, until: str, measure_latency_now: bool 
     out["chosen_lambda"] = lam
     out["validation_sweep"] = sweep
     report("prefflow", scorers["full"], {"guidance_weight": lam})
+    if p.tune_episodes:
+        out["tuning"] = tune_offline(bench, task, heldout, scorers["full"], seed, lam, sweep, report)
+    if p.cross_state_row:
+        lam_cross, _ = choose_lambda(bench, task, scorers["cross_state"], "prefflow_cross", grid)
+        out["cross_state_lambda"] = lam_cross
+        report("prefflow_cross", scorers["cross_state"], {"guidance_weight": lam_cross})
+    if p.flowdagger_alphas:
+        fd = bench.flowdagger(task, base, pairs, seed)
+        scores = []
+        for alpha in p.flowdagger_alphas:
+            res = bench.evaluate(task, fd, "flowdagger_val", "validation", p.val_episodes, {"steer_weight": alpha})
+            scores.append((res.info["success_rate"], -alpha, alpha))
+        alpha = max(scores)[2]  # ties → the smaller α, the closer to the frozen base's own noise
+        out["flowdagger_alpha"] = {"chosen": alpha, "validation": {a: rate for rate, _, a in scores}}
+        report("flowdagger", fd, {"steer_weight": alpha})
     for variant in ("no_cap", "no_zero", "pref_only") if p.ablations else ():
         report(f"{variant}@fixed", scorers[variant], {"guidance_weight": lam}, label=f"{variant}_fixed")
         lam_v, _ = choose_lambda(bench, task, scorers[variant], variant, [g for g in grid if g <= lam])

@@ -13,10 +13,11 @@ METHOD_NAMES = {
     "frozen": "Frozen pi05_small", "constant": "Constant correction (control)",
     "shuffled_context": "Shuffled context (control)", "posthoc": "Post-hoc step", "rerank5": "Rerank 5",
     "interv_bc": "Intervention BC", "qgf": "QGF (outcome critic)", "flowdagger": "FlowDAgger",
-    "prefflow": "**PreferenceFlow**",
+    "prefflow": "**PreferenceFlow**", "prefflow_offline": "PreferenceFlow, λ from held-out takeovers",
+    "prefflow_cross": "PreferenceFlow + cross-state negatives (extension)",
 }
 TABLE_I_ROWS = ("frozen", "constant", "shuffled_context", "posthoc", "rerank5", "interv_bc", "qgf", "flowdagger",
-                "prefflow")
+                "prefflow", "prefflow_offline", "prefflow_cross")
 
 
 def cell(result: dict | None) -> str:
@@ -86,6 +87,7 @@ def write_report(results: dict, out_md: Path, out_json: Path, figures_dir: Path,
     rows = [m for m in TABLE_I_ROWS if m in r or m in ("frozen", "interv_bc", "qgf", "prefflow")]
     md += table([(METHOD_NAMES[m], r.get(m, {})) for m in rows], tasks, delta_vs=r.get("frozen", {}))
     md += ["", "Chosen λ per task: " + ", ".join(f"{t}: {results['chosen_lambda'].get(t)}" for t in tasks), ""]
+    md += _tuning_agreement(results, tasks)
     md += _skipped_methods([m for m in ("interv_bc", "qgf") if not r.get(m)])
     md += _ablations(r, tasks, results) + _comparisons(r, tasks, results)
     md += ["## Intervention data quantity", "", f"![success vs takeover episodes]({rel(figures_dir / 'data_size.png')})",
@@ -136,6 +138,27 @@ def write_report(results: dict, out_md: Path, out_json: Path, figures_dir: Path,
     md += ["", "Every number above is in the JSON: `" + rel(out_json) + "`.", ""]
     out_md.parent.mkdir(parents=True, exist_ok=True)
     out_md.write_text("\n".join(md))
+
+
+def _tuning_agreement(results: dict, tasks: list[str]) -> list[str]:
+    """λ chosen offline on held-out takeovers (prefflow-tune) against λ chosen by validation rollouts."""
+    tuning = {t: v for t, v in (results.get("tuning") or {}).items() if v}
+    if not tuning:
+        return []
+    r = results["methods"]
+    md = ["### λ without rollouts (prefflow-tune on held-out takeovers)", "",
+          "| task | rollout-validation λ | its success | offline λ | its success | offline λ's validation success |",
+          "|---|---|---|---|---|---|"]
+    for t in tasks:
+        v = tuning.get(t)
+        if not v:
+            continue
+        online = cell(r.get("prefflow", {}).get(t))
+        offline = online if v["same_as_rollout_pick"] else cell(r.get("prefflow_offline", {}).get(t))
+        val = v.get("validation_success_of_offline")
+        md.append(f"| {t} | {v['rollout_lambda']} | {online} | {v['offline_lambda']} ({v['offline_schedule']}) | "
+                  f"{offline} | {'—' if val is None else f'{100 * val:.0f} %'} |")
+    return md + [""]
 
 
 def machine_description() -> str:

@@ -19,7 +19,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from ..atomic import replace_folder
+from ..atomic import remove_stale_partials, replace_folder, write_text
 
 logger = logging.getLogger(__name__)
 STAGE_FILE = "stage.json"
@@ -39,6 +39,13 @@ class StageResult:
     info: dict
 
 
+def _recorded_key(marker: Path) -> str | None:
+    try:
+        return json.loads(marker.read_text()).get("key")
+    except (OSError, ValueError, AttributeError):
+        return None
+
+
 def run_stage(name: str, out_dir: Path, inputs: dict[str, Any], build: Callable[[Path], dict | None],
               force: bool = False) -> StageResult:
     """Run `build(tmp_dir)` unless `out_dir` already holds the result for these `inputs`."""
@@ -51,6 +58,12 @@ def run_stage(name: str, out_dir: Path, inputs: dict[str, Any], build: Callable[
             logger.info("stage %s: cached (%s)", name, out_dir)
             return StageResult(name, out_dir, key, True, recorded.get("info", {}))
     tmp = out_dir.with_name(out_dir.name + ".partial")
+    remove_stale_partials(out_dir, ("old",))  # a kill between replace_folder's two renames leaves the old result
+    if not force and not out_dir.exists() and _recorded_key(tmp / STAGE_FILE) == key:
+        # killed after the build finished, before its folder was moved into place: the result is complete
+        logger.info("stage %s: finished before an interruption; moving it into place (%s)", name, out_dir)
+        replace_folder(tmp, out_dir)
+        return StageResult(name, out_dir, key, True, json.loads((out_dir / STAGE_FILE).read_text()).get("info", {}))
     if tmp.exists():
         shutil.rmtree(tmp)
     tmp.mkdir(parents=True)
@@ -58,7 +71,8 @@ def run_stage(name: str, out_dir: Path, inputs: dict[str, Any], build: Callable[
     start = time.time()
     info = build(tmp) or {}
     info["seconds"] = round(time.time() - start, 1)
-    (tmp / STAGE_FILE).write_text(json.dumps({"name": name, "key": key, "inputs": inputs, "info": info},
-                                             indent=2, default=str))
+    # written last and atomically: a `.partial` folder holding it holds a finished build
+    write_text(tmp / STAGE_FILE, json.dumps({"name": name, "key": key, "inputs": inputs, "info": info}, indent=2,
+                                            default=str))
     replace_folder(tmp, out_dir)
     return StageResult(name, out_dir, key, False, info)
