@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import logging
 from pathlib import Path
 
@@ -10,6 +11,9 @@ from ..base import describe_base, hub_offline, local_copy_hint
 logger = logging.getLogger(__name__)
 
 SCORER_READ_PATTERNS = ["*.json", "*.safetensors"]
+# Files that unpickle when loaded (torch.load, pickle): a scorer never holds one, and none is ever read.
+PICKLE_SUFFIXES = (".bin", ".pt", ".pth", ".pkl", ".pickle", ".ckpt")
+PROCESSOR_FILES = ("policy_preprocessor.json", "policy_postprocessor.json")
 # Fields fixed by the trained weights: at load time they always come from the repo's own config.json.
 TRAINED_FIELDS = ("base_fingerprint", "scored_steps", "scorer_width", "scorer_heads", "scorer_layers",
                   "feature_source", "temporal_self_attention")
@@ -42,6 +46,67 @@ def download_scorer(repo_id: str, revision: str | None = None, **hub_kwargs) -> 
             f"{' --revision ' + revision if revision else ''} --include '*.json' '*.safetensors'`, or pass the path "
             "of a local scorer folder."
         ) from err
+
+
+class ScorerFolderError(FileNotFoundError):
+    """A scorer folder (a local one or a Hub snapshot) lacks a file the scorer needs, or holds its weights only as a
+    pickle; raised before any weights (the base's or the scorer's) are loaded."""
+
+
+def _processor_files_missing(folder: Path) -> list[str]:
+    missing = []
+    for name in PROCESSOR_FILES:
+        path = folder / name
+        if not path.is_file():
+            missing.append(name)
+            continue
+        try:
+            steps = json.loads(path.read_text()).get("steps", [])
+        except (OSError, ValueError, AttributeError):
+            missing.append(f"{name} (unreadable)")
+            continue
+        missing += [step["state_file"] for step in steps if isinstance(step, dict) and step.get("state_file")
+                    and not (folder / step["state_file"]).is_file()]
+    return missing
+
+
+def check_scorer_folder(folder: Path, label: str, revision: str | None = None, *, processors: bool,
+                        from_hub: bool = False) -> None:
+    """Refuse a scorer folder that cannot be a working scorer, before anything is loaded from it: no config.json,
+    weights only as a pickle (or none), or (with `processors`) its processors missing. Pickle files next to a
+    model.safetensors are ignored (never read) with a warning."""
+    where = f"`{label}`" + (f" (revision {revision})" if revision else "") + ("" if str(folder) == label
+                                                                              else f" ({folder})")
+    pickles = sorted(p.relative_to(folder).as_posix() for p in folder.rglob("*")
+                     if p.suffix.lower() in PICKLE_SUFFIXES and p.is_file())
+    elsewhere = ("Point at the `pretrained_model` folder of a lerobot-train checkpoint "
+                 "(outputs/train/<run>/checkpoints/last/pretrained_model), which holds all of them"
+                 if not from_hub else
+                 f"Its publish was probably cut off (lerobot-train 0.7 pushes the scorer first and its processors in "
+                 f"later commits): publish the whole checkpoint again, in one commit, with `prefflow-push "
+                 f"<output_dir>/checkpoints/last --repo_id={label}`")
+    if not (folder / "config.json").is_file():
+        raise ScorerFolderError(f"The scorer {where} has no config.json, so it is not a saved prefflow scorer. "
+                                f"{elsewhere}.")
+    if not (folder / "model.safetensors").is_file():
+        if pickles:
+            raise ScorerFolderError(
+                f"The scorer {where} holds no model.safetensors, only the pickle file(s) {pickles}. prefflow loads "
+                "weights from safetensors only, since unpickling a file runs whatever code it holds; refusing to "
+                "load it. Use the model.safetensors that lerobot-train wrote (checkpoints/<step>/pretrained_model), "
+                "or, only if you trust the file, load it once with torch and re-save it with "
+                "`policy.save_pretrained(<dir>)`.")
+        raise ScorerFolderError(f"The scorer {where} has no model.safetensors. {elsewhere}.")
+    if pickles:
+        logger.warning("prefflow: the scorer %s holds pickle file(s) %s: ignored, never read (a scorer is config.json, "
+                       "model.safetensors and its processors). Delete them.", where, pickles)
+    if processors:
+        missing = _processor_files_missing(folder)
+        if missing:
+            raise ScorerFolderError(
+                f"The scorer {where} lacks its processors: {', '.join(missing)}. They hold the base's normalisation "
+                f"statistics and the chunk normaliser the scorer was trained with, so it cannot run without them. "
+                f"{elsewhere}.")
 
 
 def adopt_trained_fields(config, recorded: dict, source: str) -> None:

@@ -50,8 +50,13 @@ def check_scorer_only(folder: Path) -> None:
     if weights.stat().st_size > MAX_SCORER_BYTES:
         raise PushError(f"{weights} is {weights.stat().st_size / 1024**3:.1f} GB: a scorer is a few MB, so this "
                         "holds base weights. Refusing to upload them.")
-    with safe_open(str(weights), framework="pt") as fh:
-        foreign = [k for k in fh.keys() if not k.startswith(SCORER_PREFIX)]
+    try:
+        with safe_open(str(weights), framework="pt") as fh:
+            foreign = [k for k in fh.keys() if not k.startswith(SCORER_PREFIX)]
+    except Exception as err:  # noqa: BLE001  (safetensors raises its own error type for a cut-short file)
+        raise PushError(f"{weights} cannot be read ({type(err).__name__}: {err}): it is cut short or damaged. A "
+                        "run killed, or out of disk space, while saving a checkpoint leaves such a file; "
+                        "`checkpoints/last` points at the latest complete checkpoint.") from err
     if foreign:
         raise PushError(f"{weights} holds tensors outside the scorer ({foreign[:3]}...): refusing to upload base "
                         "weights.")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 import sys
 from pathlib import Path
@@ -14,6 +15,34 @@ def _parse_episodes(text: str | None) -> list[int] | None:
     if not text:
         return None
     return [int(x) for x in text.replace("[", "").replace("]", "").split(",") if x.strip()]
+
+
+def stage_dry_run(target: Path, stage) -> Path:
+    """`--dry_run DIR`: stage into a hidden sibling of DIR and move it into place only when complete, so that a
+    kill leaves DIR absent (or as an earlier dry run left it), never half written. An existing DIR is replaced only
+    if it is empty or an earlier dry run's (a prefflow config.json); any other folder is refused, not deleted."""
+    import shutil
+
+    from ..atomic import partial_sibling, remove_stale_partials, replace_folder
+    from ..hub.upload import PushError
+
+    target = target.expanduser().absolute()
+    if target.exists():
+        try:
+            is_earlier = json.loads((target / "config.json").read_text()).get("type") == "prefflow"
+        except (OSError, ValueError, AttributeError):
+            is_earlier = False
+        if not target.is_dir() or (any(target.iterdir()) and not is_earlier):
+            raise PushError(f"--dry_run {target} exists and is not an earlier dry run's folder; give a new or empty "
+                            "folder (its contents would be replaced).")
+    remove_stale_partials(target)  # left by a dry run that was killed
+    tmp = partial_sibling(target)
+    shutil.rmtree(tmp, ignore_errors=True)
+    try:
+        stage(tmp)
+        return replace_folder(tmp, target)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -52,8 +81,8 @@ def main(argv: list[str] | None = None) -> None:
     try:
         if args.dry_run:
             repo_id = args.repo_id or "<user>/<scorer>"
-            staged = Path(args.dry_run)
-            stage_checkpoint(args.checkpoint, staged, repo_id=repo_id, **stage_kwargs)
+            staged = stage_dry_run(Path(args.dry_run),
+                                   lambda tmp: stage_checkpoint(args.checkpoint, tmp, repo_id=repo_id, **stage_kwargs))
             for name in scorer_file_set(staged):
                 print(f"{(staged / name).stat().st_size:>12,d}  {name}")
             return

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from lerobot_prefflow.atomic import partial_sibling, replace_folder
+from lerobot_prefflow.atomic import partial_sibling, remove_stale_partials, replace_folder
 from lerobot_prefflow.data.stats import write_global_quantiles
 from lerobot_prefflow.quiet import quiet_video_encoders
 from lerobot_prefflow.sim.tasks import ACTION_NAMES, STATE_NAMES, get_task
@@ -64,6 +64,7 @@ def atomic_dataset(root: str | Path, repo_id: str, features: dict, fps: int = 30
     if root.exists() and not overwrite:
         raise FileExistsError(f"{root} already exists; pass --overwrite to replace it or choose another --output.root")
     root.parent.mkdir(parents=True, exist_ok=True)
+    remove_stale_partials(root)  # left by a recording that was killed (a kill -9 runs no cleanup)
     tmp = partial_sibling(root)
     if tmp.exists():
         shutil.rmtree(tmp)

@@ -9,6 +9,7 @@ LeRobot 0.7's end of training (`lerobot.common.train_utils.publish_trained_model
 from __future__ import annotations
 
 import copy
+import errno
 import json
 import logging
 import os
@@ -16,9 +17,10 @@ from pathlib import Path
 from tempfile import TemporaryDirectory
 from typing import Any
 
+from ...atomic import DiskFullError, disk_full_message, is_disk_full
 from ...base import BASE_WEIGHTS, BaseResolutionError
 from ...hub.card import dataset_context, render_model_card, training_context
-from ...hub.download import adopt_trained_fields, base_needed_message, download_scorer
+from ...hub.download import adopt_trained_fields, base_needed_message, check_scorer_folder, download_scorer
 from ...hub.upload import finalize_staged, require_repo_id, require_token, upload_scorer_folder
 
 logger = logging.getLogger(__name__)
@@ -41,6 +43,24 @@ class PrefflowHubMixin:
             results=results if results is not None else os.environ.get("PREFFLOW_CARD_RESULTS") or None,
             scorer_file=scorer_file, base_type=getattr(getattr(base, "config", None), "type", None),
         )
+
+    # -- saving (lerobot-train's checkpoints, save_pretrained) -------------------------------------------------------
+    def _save_pretrained(self, save_directory: Path) -> None:
+        """LeRobot's save, except on a full disk: the files it had begun (config.json, a cut-short
+        model.safetensors) are removed, so the folder does not look like a checkpoint, and the error names the
+        folder, the free space and the space the scorer needs. lerobot-train then stops before it points
+        `checkpoints/last` at this step: `last` stays on the previous complete checkpoint."""
+        save_directory = Path(save_directory)
+        try:
+            super()._save_pretrained(save_directory)
+        except Exception as err:
+            if not is_disk_full(err):
+                raise
+            for name in ("config.json", BASE_WEIGHTS):
+                (save_directory / name).unlink(missing_ok=True)
+            needed = sum(t.numel() * t.element_size() for t in self.state_dict().values())
+            raise DiskFullError(errno.ENOSPC, disk_full_message(
+                save_directory, needed, f"the scorer's {BASE_WEIGHTS}", f"{type(err).__name__}: {err}")) from err
 
     def _stage_and_upload(self, repo_id: str, *, token=None, private=None, branch=None, create_pr=None,
                           commit_message=None, metrics=None, dataset_repo_id=None):
@@ -88,8 +108,12 @@ class PrefflowHubMixin:
         label = kwargs.pop("hub_source", None) or source  # what the user asked for (load_scorer passes the repo id)
         hub_kwargs = {k: kwargs.pop(k) for k in ("cache_dir", "token", "force_download", "local_files_only",
                                                   "proxies", "resume_download") if k in kwargs}
-        folder = Path(source) if Path(source).is_dir() else download_scorer(source, revision, **hub_kwargs)
-        recorded = json.loads((folder / "config.json").read_text()) if (folder / "config.json").is_file() else {}
+        from_hub = not Path(source).is_dir()
+        folder = download_scorer(source, revision, **hub_kwargs) if from_hub else Path(source)
+        if not kwargs.pop("scorer_checked", False):  # load_scorer checked it already (processors included)
+            # before the base is loaded; a Hub scorer needs its processors (lerobot-eval loads them next)
+            check_scorer_folder(folder, label, revision, processors=from_hub, from_hub=from_hub)
+        recorded = json.loads((folder / "config.json").read_text())
         if config is not None:
             adopt_trained_fields(config, recorded, source)
         try:

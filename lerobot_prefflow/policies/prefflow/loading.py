@@ -7,7 +7,7 @@ from pathlib import Path
 from lerobot.configs.policies import PreTrainedConfig
 from lerobot.policies.factory import make_pre_post_processors
 
-from ...hub.download import download_scorer
+from ...hub.download import check_scorer_folder, download_scorer
 from .modeling_prefflow import PrefflowPolicy
 
 
@@ -16,7 +16,9 @@ def load_scorer(repo_id_or_path: str | Path, *, revision: str | None = None, bas
     """(policy, preprocessor, postprocessor) of a scorer, everything at `revision` (config, weights, processors),
     its base from the recorded reference or `base_path`/`base_revision`."""
     source = str(repo_id_or_path)
-    folder = Path(source) if Path(source).is_dir() else download_scorer(source, revision)
+    from_hub = not Path(source).is_dir()
+    folder = download_scorer(source, revision) if from_hub else Path(source)
+    check_scorer_folder(folder, source, revision, processors=True, from_hub=from_hub)  # before any weights load
     config = PreTrainedConfig.from_pretrained(folder)
     if base_path is not None:
         config.base_path, config.base_revision = str(base_path), base_revision
@@ -27,7 +29,7 @@ def load_scorer(repo_id_or_path: str | Path, *, revision: str | None = None, bas
     for key, value in config_overrides.items():
         setattr(config, key, value)
     config.pretrained_path = folder
-    policy = PrefflowPolicy.from_pretrained(folder, config=config, hub_source=source,
+    policy = PrefflowPolicy.from_pretrained(folder, config=config, hub_source=source, scorer_checked=True,
                                             **({"revision": revision} if revision else {}))
     pre, post = make_pre_post_processors(config, pretrained_path=str(folder),
                                          preprocessor_overrides={"device_processor": {"device": str(config.device)}})

@@ -20,9 +20,11 @@ from ...base import (
 )
 from ...hub.card import dataset_context, render_model_card, training_context
 from ...hub.card_metrics import DEFAULT_METRIC_FRAMES, compute_card_metrics
-from ...hub.upload import check_scorer_only, finalize_staged, require_repo_id, require_token, scorer_file_set, \
-    upload_scorer_folder
+from ...hub.upload import PushError, check_scorer_only, finalize_staged, require_repo_id, require_token, \
+    scorer_file_set, upload_scorer_folder
 from .modeling_prefflow import PrefflowPolicy
+
+PROCESSOR_FILES = ("policy_preprocessor.json", "policy_postprocessor.json")
 
 
 def find_pretrained_model(path: str | Path) -> Path:
@@ -42,6 +44,12 @@ def stage_checkpoint(checkpoint: str | Path, staged: Path, *, repo_id: str, base
     """Copy the uploadable files of a checkpoint into `staged`, rewrite the base reference if asked (checked by
     fingerprint), compute the metrics and write our card. Returns the metrics (or None)."""
     source = find_pretrained_model(checkpoint)
+    check_scorer_only(source)  # here too, so that an error names the checkpoint's file, not the staged copy
+    missing = [name for name in PROCESSOR_FILES if not (source / name).is_file()]
+    if missing:
+        raise PushError(f"{source} lacks {', '.join(missing)}: lerobot-train writes the processors with every "
+                        "checkpoint, and without them the scorer cannot be loaded (lerobot-eval, load_scorer). "
+                        "Push a complete checkpoint (`checkpoints/last` points at the latest one).")
     staged.mkdir(parents=True, exist_ok=True)
     for name in scorer_file_set(source):
         if name == "README.md":
@@ -87,9 +95,11 @@ def stage_checkpoint(checkpoint: str | Path, staged: Path, *, repo_id: str, base
             dataset = dataset_context(LeRobotDatasetMetadata(dataset_repo_id, root=dataset_root))
         except Exception:  # noqa: BLE001  (the card just omits the sizes)
             dataset = None
+    tuning = staged / "tuning.json"  # prefflow-tune's record (lerobot_prefflow/tuning/), uploaded with the scorer
     card = render_model_card(config, repo_id=repo_id, dataset_repo_id=dataset_repo_id, dataset=dataset,
                              training=training_context(train_cfg), metrics=metrics, results=results,
-                             scorer_file=staged / BASE_WEIGHTS, base_type=base_type)
+                             scorer_file=staged / BASE_WEIGHTS, base_type=base_type,
+                             tuning=tuning if tuning.is_file() else None)
     card.save(str(staged / "README.md"))
     return metrics
 
