@@ -14,15 +14,15 @@ Prints two tables:
 from __future__ import annotations
 
 import argparse
-import os
+import sys
+from pathlib import Path
 
-os.environ.setdefault("HF_HUB_OFFLINE", "1")
-os.environ.setdefault("MUJOCO_GL", "egl")
+import numpy as np
 
-import numpy as np  # noqa: E402
-import torch  # noqa: E402
+if __package__ in (None, ""):  # run as a file: the repository root on the path, for `benchmarks.common`
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-import lerobot_policy_prefflow  # noqa: E402,F401
+from benchmarks.common import policy_observation, register_plugin  # noqa: E402
 
 
 def _mm(x: np.ndarray) -> str:
@@ -30,7 +30,7 @@ def _mm(x: np.ndarray) -> str:
 
 
 def sensitivity(policy_path: str) -> None:
-    from lerobot.envs import preprocess_observation
+    import torch
 
     from lerobot_prefflow.sim.recording import make_env
     from lerobot_prefflow.sim.takeovers import LeRobotPolicyAdapter, env_config_for
@@ -40,10 +40,7 @@ def sensitivity(policy_path: str) -> None:
     obs, _ = env.reset(seed=200003)
 
     def chunk(state, pixels) -> np.ndarray:
-        batch = {"agent_pos": state[None], "pixels": {k: np.asarray(v)[None] for k, v in pixels.items()}}
-        observation = preprocess_observation(batch)
-        observation["task"] = [env.unwrapped.task]
-        observation = adapter.preprocessor(adapter.env_preprocessor(observation))
+        observation = policy_observation(adapter, [{"agent_pos": state, "pixels": pixels}], env.unwrapped.task)
         torch.manual_seed(0)
         with torch.no_grad():
             return adapter.postprocessor(adapter.policy.predict_action_chunk(observation))[0].numpy()
@@ -64,6 +61,7 @@ def sensitivity(policy_path: str) -> None:
 
 
 def fit(policy_path: str, dataset_root: str) -> None:
+    import torch
     from lerobot.configs.policies import PreTrainedConfig
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
     from lerobot.policies.factory import get_policy_class, make_pre_post_processors
@@ -109,6 +107,7 @@ def main() -> None:
     parser.add_argument("--policy.path", dest="policy_path", required=True)
     parser.add_argument("--dataset.root", dest="dataset_root", required=True, help="the demos the base trained on")
     args = parser.parse_args()
+    register_plugin()
     sensitivity(args.policy_path)
     fit(args.policy_path, args.dataset_root)
 

@@ -9,15 +9,22 @@ globally (centimetres off).
 from __future__ import annotations
 
 import argparse
+import sys
+from pathlib import Path
 
 import numpy as np
-from common import add_sim_policy_args, open_sim_policy
+
+if __package__ in (None, ""):  # run as a file: the repository root on the path, for `benchmarks.common`
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from benchmarks.common import add_sim_policy_args, check_sim_args, open_sim_policy  # noqa: E402
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     add_sim_policy_args(parser, split="demo", episodes=6)
     args = parser.parse_args()
+    check_sim_args(parser, args)
 
     from lerobot_prefflow.sim.seeds import episode_seeds
     from lerobot_prefflow.sim.takeovers import GateConfig, run_takeover_episode

@@ -13,9 +13,15 @@ no scorer on these features can make its correction depend on the cell.
 from __future__ import annotations
 
 import argparse
+import sys
+from pathlib import Path
 
 import numpy as np
-from common import add_sim_policy_args, open_sim_policy
+
+if __package__ in (None, ""):  # run as a file: the repository root on the path, for `benchmarks.common`
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from benchmarks.common import add_sim_policy_args, check_sim_args, open_sim_policy, policy_observation  # noqa: E402
 
 
 def main() -> None:
@@ -24,6 +30,7 @@ def main() -> None:
     parser.add_argument("--feature-source", default=None, help="default: the scorer's own")
     parser.add_argument("--flat", action="store_true")
     args = parser.parse_args()
+    check_sim_args(parser, args)
 
     import torch
 
@@ -39,7 +46,7 @@ def main() -> None:
         for i, cell in enumerate(cells):
             obs, _ = env.reset(seed=seed, options={"cell": cell})
             with torch.inference_mode():
-                encoded = backbone.encode(adapter._policy_batch([obs], env.unwrapped.task_description))
+                encoded = backbone.encode(policy_observation(adapter, [obs], env.unwrapped.task_description))
             mask = encoded.mask[0].float()[:, None]
             tokens = encoded.tokens[0] * mask
             features.append((tokens.flatten() if args.flat else tokens.sum(0) / mask.sum()).numpy())

@@ -6,15 +6,22 @@ meta device, no memory): the scorer must be ≤ 1 % of the base.
 
 from __future__ import annotations
 
+import argparse
+import sys
 import tempfile
 from pathlib import Path
 
-import torch
+if __package__ in (None, ""):  # run as a file: the repository root on the path, for `benchmarks.common`
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from common import print_table, small_setup
+from benchmarks.common import print_table, small_setup  # noqa: E402
 
 
 def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.parse_args()
+
+    import torch
     from lerobot.policies.pi05.configuration_pi05 import PI05Config
     from lerobot.policies.pi05.modeling_pi05 import PI05Pytorch
 

@@ -1,4 +1,11 @@
-"""Shared set-up for the benchmarks: a small pi05 base, a prefflow policy on it, and timing helpers."""
+"""What the benchmarks share: a small pi05 base and a prefflow policy on it, timing helpers, the sim rollout's
+arguments and the public pieces of `LeRobotPolicyAdapter`'s observation and action path.
+
+Importing this module is cheap (no torch, no LeRobot), so that every script's `--help` is instant; the helpers
+import what they need when called. Scripts import it as `benchmarks.common`; a script run as a file
+(`python benchmarks/<script>.py`) first puts the repository root on `sys.path`, so both that and
+`python -m benchmarks.<script>` work from the repository root.
+"""
 
 from __future__ import annotations
 
@@ -7,25 +14,29 @@ import os
 import random
 import resource
 import statistics
-import tempfile
 import time
 from pathlib import Path
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-import numpy as np  # noqa: E402
-import torch  # noqa: E402
-
-import lerobot_policy_prefflow  # noqa: E402,F401
-
+REPO = Path(__file__).resolve().parents[1]
 CAMERAS = ["observation.images.wrist", "observation.images.front", "observation.images.side"]
+
+
+def register_plugin() -> None:
+    """Register prefflow's policies, processors and the sim env with LeRobot (as its plugin discovery does)."""
+    import lerobot_policy_prefflow  # noqa: F401
 
 
 def small_setup(workdir: Path | None = None, **policy_overrides):
     """A pi05_small base like the benchmark's (3 cameras at 64 px, state 10, action 4) and a prefflow policy."""
+    import tempfile
+
+    import torch
     from lerobot.configs import FeatureType, PolicyFeature
 
+    register_plugin()
     from lerobot_prefflow.policies.pi05_small.checkpoint import write_pi05_small_checkpoint
     from lerobot_prefflow.policies.prefflow.configuration_prefflow import PrefflowConfig
     from lerobot_prefflow.policies.prefflow.modeling_prefflow import PrefflowPolicy
@@ -44,6 +55,8 @@ def small_setup(workdir: Path | None = None, **policy_overrides):
 
 
 def raw_batch(batch_size: int, seed: int = 0) -> dict:
+    import torch
+
     g = torch.Generator().manual_seed(seed)
     batch = {cam: torch.rand(batch_size, 3, 64, 64, generator=g) for cam in CAMERAS}
     batch["observation.state"] = torch.rand(batch_size, 10, generator=g) * 2 - 1
@@ -57,6 +70,13 @@ def raw_batch(batch_size: int, seed: int = 0) -> dict:
     return batch
 
 
+def _summary(samples: list[float]) -> dict:
+    import numpy as np
+
+    return {"median_ms": statistics.median(samples), "p10_ms": float(np.percentile(samples, 10)),
+            "p90_ms": float(np.percentile(samples, 90))}
+
+
 def timeit(fn, repeats: int, warmup: int = 3) -> dict:
     for _ in range(warmup):
         fn()
@@ -65,8 +85,7 @@ def timeit(fn, repeats: int, warmup: int = 3) -> dict:
         start = time.perf_counter()
         fn()
         samples.append(1000 * (time.perf_counter() - start))
-    return {"median_ms": statistics.median(samples), "p10_ms": float(np.percentile(samples, 10)),
-            "p90_ms": float(np.percentile(samples, 90)), "repeats": repeats}
+    return {**_summary(samples), "repeats": repeats}
 
 
 def elapsed_ms(fn) -> float:
@@ -89,14 +108,15 @@ def timeit_interleaved(calls: dict, repeats: int, warmup: int = 3, clock=elapsed
         rng.shuffle(order)
         for name in order:
             samples[name].append(clock(calls[name]))
-    return {name: {"median_ms": statistics.median(s), "p10_ms": float(np.percentile(s, 10)),
-                   "p90_ms": float(np.percentile(s, 90)), "min_ms": min(s), "max_ms": max(s), "repeats": repeats}
+    return {name: {**_summary(s), "min_ms": min(s), "max_ms": max(s), "repeats": repeats}
             for name, s in samples.items()}
 
 
 def chunk_modes(backbone, batch: dict, scorer, k: int = 10) -> dict:
     """The timed calls of the real-size latency benchmarks, each one whole chunk (prefix pass + flow steps):
     `base` (λ = 0, the base's own sampler), `guided` (λ = 1) and `rerank5` (5 candidates)."""
+    import torch
+
     from lerobot_prefflow.guidance import Guidance, rerank_chunks, sample_guided_chunk
 
     def chunk(lam: float):
@@ -138,17 +158,27 @@ def print_table(title: str, header: list[str], rows: list[list]) -> None:
         print("| " + " | ".join(f"{x:.2f}" if isinstance(x, float) else str(x) for x in row) + " |")
 
 
+# ------------------------------------------------------------------ frozen policies in the simulated env
 def add_sim_policy_args(parser, split: str, episodes: int) -> None:
     """The arguments of the scripts that roll a frozen LeRobot policy out in the simulated insertion env."""
     parser.add_argument("--policy.path", dest="policy_path", required=True)
-    parser.add_argument("--task", default="usb")
-    from lerobot_prefflow.sim.tasks import SPLITS
-
-    parser.add_argument("--split", default=split, choices=SPLITS)
+    parser.add_argument("--task", default="usb", help="a task of lerobot_prefflow.sim.tasks.TASKS (default: usb)")
+    parser.add_argument("--split", default=split,
+                        help=f"a split of lerobot_prefflow.sim.tasks.SPLITS (default: {split})")
     parser.add_argument("--episodes", type=int, default=episodes, help=f"validation episodes (default: {episodes})")
     parser.add_argument("--episode-length", type=int, default=300)
     parser.add_argument("--flow-steps", type=int, default=None,
                         help="override the policy's num_inference_steps (prefflow-bench deploys with 1)")
+
+
+def check_sim_args(parser, args) -> None:
+    """`add_sim_policy_args`' task and split against the simulator's (after parsing, so `--help` stays cheap)."""
+    from lerobot_prefflow.sim.tasks import SPLITS, TASKS
+
+    if args.task not in TASKS:
+        parser.error(f"--task {args.task!r}: use one of {', '.join(TASKS)}")
+    if args.split not in SPLITS:
+        parser.error(f"--split {args.split!r}: use one of {', '.join(SPLITS)}")
 
 
 def sim_policy(args, **overrides):
@@ -169,12 +199,33 @@ def open_sim_policy(args, **overrides):
     return make_env(args.task, args.split, 64, args.episode_length), sim_policy(args, **overrides)
 
 
+def policy_observation(adapter, observations: list[dict], task: str) -> dict:
+    """Env observations → the policy's preprocessed batch, through the adapter's public processors, as
+    lerobot-eval (and `LeRobotPolicyAdapter.act_chunks`) preprocess them."""
+    import numpy as np
+    from lerobot.envs import preprocess_observation
+
+    batch = {"agent_pos": np.stack([np.asarray(o["agent_pos"]) for o in observations])}
+    if "pixels" in observations[0]:
+        batch["pixels"] = {k: np.stack([np.asarray(o["pixels"][k]) for o in observations])
+                           for k in observations[0]["pixels"]}
+    observation = preprocess_observation(batch)
+    observation["task"] = [task] * len(observations)
+    return adapter.preprocessor(adapter.env_preprocessor(observation))
+
+
+def env_actions(adapter, action):
+    """A normalised (B, A) policy action → the (B, 4) env actions, through the adapter's public postprocessors."""
+    from lerobot.utils.constants import ACTION
+
+    action = adapter.env_postprocessor({ACTION: adapter.postprocessor(action)})[ACTION]
+    return action.to("cpu").numpy().reshape(action.shape[0], -1)
+
+
 def write_json(path: str, args, rows: list) -> None:
     """A benchmark's rows with the arguments that made them."""
-    import json
-
     with open(path, "w") as f:
-        json.dump({"args": vars(args), "rows": rows}, f, indent=2)
+        json.dump({"args": vars(args), "rows": rows}, f, indent=2, default=str)
 
 
 def success_row(successes, **fields) -> dict:

@@ -9,13 +9,17 @@ dataset; dataset writing is excluded.
 from __future__ import annotations
 
 import argparse
+import sys
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 
-from common import CAMERAS, peak_rss_mib, print_table
+if __package__ in (None, ""):  # run as a file: the repository root on the path, for `benchmarks.common`
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from benchmarks.common import CAMERAS, peak_rss_mib, print_table  # noqa: E402
 
 
 def main() -> None:

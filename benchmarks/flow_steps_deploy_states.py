@@ -16,9 +16,21 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
+from pathlib import Path
 
 import numpy as np
-from common import add_sim_policy_args, open_sim_policy
+
+if __package__ in (None, ""):  # run as a file: the repository root on the path, for `benchmarks.common`
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from benchmarks.common import (  # noqa: E402
+    add_sim_policy_args,
+    check_sim_args,
+    open_sim_policy,
+    policy_observation,
+    sim_policy,
+)
 
 NEAR_PORT = 0.005
 
@@ -31,15 +43,18 @@ def main() -> None:
     parser.add_argument("--draws", type=int, default=8)
     parser.add_argument("--json", default=None)
     args = parser.parse_args()
+    check_sim_args(parser, args)
 
     import torch
-    from lerobot.envs import preprocess_observation
 
     from lerobot_prefflow.sim.seeds import episode_seeds
     from lerobot_prefflow.sim.tasks import misalignment
 
     torch.set_num_threads(1)
-    env, adapter = open_sim_policy(args)
+    env, adapter = open_sim_policy(args, num_inference_steps=args.drive)
+    # one policy per step count, each built with its own `num_inference_steps` (a config override, as
+    # lerobot-eval's --policy.num_inference_steps sets it); `adapter`'s processors serve them all
+    samplers = {steps: sim_policy(args, num_inference_steps=steps).policy for steps in args.compare}
     sim, policy, cfg = env.unwrapped, adapter.policy, adapter.policy.config
     spec = sim.spec_task
     h = cfg.n_action_steps
@@ -53,11 +68,7 @@ def main() -> None:
         success = False
         while True:
             if not queue:
-                batch = {"agent_pos": np.asarray(obs["agent_pos"])[None],
-                         "pixels": {c: np.asarray(v)[None] for c, v in obs["pixels"].items()}}
-                observation = preprocess_observation(batch)
-                observation["task"] = [sim.task_description]
-                observation = adapter.preprocessor(adapter.env_preprocessor(observation))
+                observation = policy_observation(adapter, [obs], sim.task_description)
                 shape = (1, cfg.chunk_size, cfg.max_action_dim)
                 row = {"seed": seed, "height": float(-sim.port_errors()["insertion_depth"]),
                        "needed": needed.tolist()}
@@ -65,10 +76,9 @@ def main() -> None:
                 rep = {k: (v.repeat(n, *[1] * (v.dim() - 1)) if isinstance(v, torch.Tensor) else v)
                        for k, v in observation.items()}
                 for steps in args.compare:
-                    cfg.num_inference_steps = steps
                     noise = torch.randn((n, *shape[1:]), generator=g)
                     with torch.inference_mode():
-                        chunk = adapter.postprocessor(policy.predict_action_chunk(rep, noise=noise)).numpy()
+                        chunk = adapter.postprocessor(samplers[steps].predict_action_chunk(rep, noise=noise)).numpy()
                     target = chunk[:, :h].mean(1)  # (draws, 4) in the frame
                     err = target - needed
                     mis = [misalignment(spec, e[0], e[1], e[3]) for e in err]
@@ -76,7 +86,6 @@ def main() -> None:
                                         "misaligned": float(np.mean([m > spec.clearance for m in mis])),
                                         "misalignment": float(np.mean(mis))}
                 rows.append(row)
-                cfg.num_inference_steps = args.drive
                 noise = torch.randn(shape, generator=g)
                 with torch.inference_mode():
                     chunk = adapter.postprocessor(policy.predict_action_chunk(observation, noise=noise)).numpy()[0]

@@ -21,11 +21,15 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
+from pathlib import Path
 
 import numpy as np
-import torch
 
-import common  # noqa: F401  (environment defaults, plugin registration)
+if __package__ in (None, ""):  # run as a file: the repository root on the path, for `benchmarks.common`
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from benchmarks.common import register_plugin  # noqa: E402
 
 DIMS = ("x mm", "y mm", "z mm", "yaw °")
 CLEARANCE = {"usb": 0.0004, "ethernet": 0.0005, "sata": 0.0003, "charger": 0.0005}
@@ -45,6 +49,10 @@ def main() -> None:
     parser.add_argument("--steps", type=int, nargs="+", default=[1, 2, 3, 5, 10])
     parser.add_argument("--json", default=None)
     args = parser.parse_args()
+
+    import torch
+
+    register_plugin()
     torch.set_num_threads(1)
 
     from lerobot.configs.policies import PreTrainedConfig

@@ -17,9 +17,21 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
+from pathlib import Path
 
 import numpy as np
-from common import add_sim_policy_args, open_sim_policy
+
+if __package__ in (None, ""):  # run as a file: the repository root on the path, for `benchmarks.common`
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from benchmarks.common import (  # noqa: E402
+    add_sim_policy_args,
+    check_sim_args,
+    env_actions,
+    open_sim_policy,
+    policy_observation,
+)
 
 
 def collect(env, adapter, seeds, max_height: float) -> list[dict]:
@@ -35,7 +47,7 @@ def collect(env, adapter, seeds, max_height: float) -> list[dict]:
         generator = torch.Generator().manual_seed(seed)
         done = False
         while not done:
-            observation = adapter._policy_batch([obs], sim.task_description)  # as lerobot-eval preprocesses
+            observation = policy_observation(adapter, [obs], sim.task_description)  # as lerobot-eval preprocesses
             noise = torch.randn(adapter.noise_shape(), generator=generator)
             with torch.inference_mode():
                 chunk = policy.predict_action_chunk(observation, noise=noise)  # (1, H, A), normalised
@@ -51,7 +63,7 @@ def collect(env, adapter, seeds, max_height: float) -> list[dict]:
                 rows.append({"seed": seed, "cell": sim.cell, "height": float(height),
                              "grad_norm": float(grad.norm()), "push": moved[0].numpy().tolist(),
                              "needed": needed.tolist()})
-            for action in adapter._env_action(chunk[0, : policy.config.n_action_steps]):  # steps as a batch
+            for action in env_actions(adapter, chunk[0, : policy.config.n_action_steps]):  # steps as a batch
                 obs, _, terminated, truncated, _ = env.step(action)
                 if terminated or truncated:
                     done = True
@@ -109,6 +121,7 @@ def main() -> None:
     parser.add_argument("--out", default="grad_by_cell.png")
     parser.add_argument("--json", default=None)
     args = parser.parse_args()
+    check_sim_args(parser, args)
 
     import torch
 

@@ -12,9 +12,22 @@ the detector's frame (privileged): what a demo-trained base, aiming at the frame
 from __future__ import annotations
 
 import argparse
+import sys
+from pathlib import Path
 
 import numpy as np
-from common import add_sim_policy_args, open_sim_policy, sim_policy, write_json
+
+if __package__ in (None, ""):  # run as a file: the repository root on the path, for `benchmarks.common`
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from benchmarks.common import (  # noqa: E402
+    add_sim_policy_args,
+    check_sim_args,
+    open_sim_policy,
+    policy_observation,
+    sim_policy,
+    write_json,
+)
 
 NEAR_PORT = 0.005  # m above the board: below this a row counts as "at or in the port"
 
@@ -26,9 +39,9 @@ def main() -> None:
     parser.add_argument("--max-steps", type=int, default=120, help="env steps per episode (default: 120)")
     parser.add_argument("--json", default=None, help="also write every row here")
     args = parser.parse_args()
+    check_sim_args(parser, args)
 
     import torch
-    from lerobot.envs import preprocess_observation
 
     from lerobot_prefflow.sim.seeds import episode_seeds
 
@@ -47,11 +60,7 @@ def main() -> None:
         queue: list = []
         for _ in range(args.max_steps):
             if not queue:
-                batch = {"agent_pos": np.asarray(obs["agent_pos"])[None],
-                         "pixels": {c: np.asarray(v)[None] for c, v in obs["pixels"].items()}}
-                observation = preprocess_observation(batch)
-                observation["task"] = [sim.task_description]
-                observation = adapter.preprocessor(adapter.env_preprocessor(observation))
+                observation = policy_observation(adapter, [obs], sim.task_description)
                 noise = policy.backbone.sample_noise(1, "cpu")
                 chunks = {}
                 for weight, weighted in policies.items():

@@ -12,10 +12,13 @@ whole chunks.
 from __future__ import annotations
 
 import argparse
+import sys
+from pathlib import Path
 
-import torch
+if __package__ in (None, ""):  # run as a file: the repository root on the path, for `benchmarks.common`
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from common import print_table, raw_batch, small_setup, timeit_interleaved
+from benchmarks.common import print_table, raw_batch, small_setup, timeit_interleaved  # noqa: E402
 
 
 def main() -> None:
@@ -23,6 +26,9 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=300)
     parser.add_argument("--batch-sizes", default="1,4,16")
     args = parser.parse_args()
+
+    import torch
+
 
     from lerobot_prefflow.guidance import CompiledGuidance, guide_velocity, preference_gradient
 

@@ -16,9 +16,15 @@ the demos); each frame's noise is seeded by its index, so every step's run sees 
 from __future__ import annotations
 
 import argparse
+import sys
+from pathlib import Path
 
 import numpy as np
-from common import print_table, write_json
+
+if __package__ in (None, ""):  # run as a file: the repository root on the path, for `benchmarks.common`
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from benchmarks.common import print_table, write_json  # noqa: E402
 
 DIMS = ("x", "y", "z", "yaw")
 

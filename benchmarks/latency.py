@@ -12,11 +12,14 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
+from pathlib import Path
 
-import torch
+if __package__ in (None, ""):  # run as a file: the repository root on the path, for `benchmarks.common`
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from common import peak_rss_mib, print_table, raw_batch, small_setup, timeit_interleaved
+from benchmarks.common import peak_rss_mib, print_table, raw_batch, small_setup, timeit_interleaved  # noqa: E402
 
 
 def main() -> None:
@@ -27,6 +30,9 @@ def main() -> None:
     parser.add_argument("--json", default=None)
     parser.add_argument("--no-compile", action="store_true", help="skip the compiled-guidance column")
     args = parser.parse_args()
+
+    import torch
+
     if args.threads:
         torch.set_num_threads(args.threads)
     # One policy per sampling mode, each built with its config (the same base folder, the same seeded scorer).

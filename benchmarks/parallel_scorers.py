@@ -13,11 +13,15 @@ from __future__ import annotations
 import argparse
 import os
 import shutil
+import sys
 import threading
 import time
 from pathlib import Path
 
-from common import print_table
+if __package__ in (None, ""):  # run as a file: the repository root on the path, for `benchmarks.common`
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from benchmarks.common import print_table  # noqa: E402
 
 
 def main() -> None:

@@ -16,23 +16,29 @@ from __future__ import annotations
 
 import argparse
 import resource
+import sys
 import time
+from pathlib import Path
 
-import torch
+if __package__ in (None, ""):  # run as a file: the repository root on the path, for `benchmarks.common`
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from common import add_timings, chunk_modes, elapsed_ms, print_and_save, timeit_interleaved
+from benchmarks.common import add_timings, chunk_modes, elapsed_ms, print_and_save, timeit_interleaved  # noqa: E402
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    parser.add_argument("--device", default=None, help="default: cuda when a GPU is visible, else cpu")
     parser.add_argument("--repeats", type=int, default=30)
     parser.add_argument("--warmup", type=int, default=None, help="untimed calls first (default 3 on GPU, 1 on CPU)")
     parser.add_argument("--batch-size", type=int, default=1)
     parser.add_argument("--scaling-batch", type=int, default=0, help="also time a base chunk at this batch size")
     parser.add_argument("--json", default=None)
     args = parser.parse_args()
-    device = torch.device(args.device)
+
+    import torch
+
+    device = torch.device(args.device or ("cuda" if torch.cuda.is_available() else "cpu"))
     if device.type == "cuda" and not torch.cuda.is_available():
         raise SystemExit("--device cuda: no CUDA GPU is visible. Use --device cpu, or run on a GPU machine.")
     warmup = args.warmup if args.warmup is not None else (3 if device.type == "cuda" else 1)

@@ -20,11 +20,14 @@ from __future__ import annotations
 
 import argparse
 import resource
+import sys
 import time
+from pathlib import Path
 
-import torch
+if __package__ in (None, ""):  # run as a file: the repository root on the path, for `benchmarks.common`
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from common import add_timings, chunk_modes, elapsed_ms, print_and_save, timeit_interleaved
+from benchmarks.common import add_timings, chunk_modes, elapsed_ms, print_and_save, timeit_interleaved  # noqa: E402
 
 SMOLVLM2_500M = dict(vlm_width=960, vlm_depth=32, vlm_mlp_dim=2560, vlm_heads=15, vlm_kv_heads=5, head_dim=64,
                      vision_width=768, vision_depth=12, vision_mlp_dim=3072, vision_heads=12, vision_patch_size=16,
@@ -49,6 +52,9 @@ def main() -> None:
                              "shared machine than wall time")
     parser.add_argument("--json", default=None)
     args = parser.parse_args()
+
+    import torch
+
 
     from lerobot.configs import FeatureType, PolicyFeature
 

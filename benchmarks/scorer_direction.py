@@ -13,14 +13,15 @@ the base somewhere else than the humans did.
 from __future__ import annotations
 
 import argparse
-import os
+import sys
+from pathlib import Path
 
-os.environ.setdefault("HF_HUB_OFFLINE", "1")
+import numpy as np
 
-import numpy as np  # noqa: E402
-import torch  # noqa: E402
+if __package__ in (None, ""):  # run as a file: the repository root on the path, for `benchmarks.common`
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-import lerobot_policy_prefflow  # noqa: E402,F401
+from benchmarks.common import register_plugin  # noqa: E402
 
 
 def main() -> None:
@@ -31,6 +32,7 @@ def main() -> None:
     parser.add_argument("--batch", type=int, default=32)
     args = parser.parse_args()
 
+    import torch
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
     from lerobot.policies.factory import make_pre_post_processors
 
@@ -38,6 +40,7 @@ def main() -> None:
     from lerobot_prefflow.guidance import preference_gradient
     from lerobot_prefflow.policies.prefflow.modeling_prefflow import PrefflowPolicy
 
+    register_plugin()
     policy = PrefflowPolicy.from_pretrained(args.policy_path).eval()
     pre, _ = make_pre_post_processors(policy.config, pretrained_path=args.policy_path)
     ds = LeRobotDataset("local/pairs", root=args.root)

@@ -17,13 +17,15 @@ from __future__ import annotations
 
 import argparse
 import gc
+import sys
 import tempfile
 import time
 from pathlib import Path
 
-import torch
+if __package__ in (None, ""):  # run as a file: the repository root on the path, for `benchmarks.common`
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from common import CAMERAS, peak_rss_mib, print_table
+from benchmarks.common import CAMERAS, peak_rss_mib, print_table  # noqa: E402
 
 # pi05's towers (LeRobot's `gemma_2b` / `gemma_300m` variants and PaliGemma's SigLIP so400m/14) as pi05_small fields.
 REAL_PI05_SIZE = dict(vlm_width=2048, vlm_depth=18, vlm_mlp_dim=16384, head_dim=256, expert_width=1024,
@@ -32,6 +34,8 @@ REAL_PI05_SIZE = dict(vlm_width=2048, vlm_depth=18, vlm_mlp_dim=16384, head_dim=
 
 
 def run(policy, batches, steps: int, warmup: int) -> float:
+    import torch
+
     optimizer = torch.optim.AdamW(policy.get_optim_params(), lr=1e-4)
     for i in range(warmup + steps):
         if i == warmup:
@@ -55,12 +59,16 @@ def main() -> None:
     parser.add_argument("--scorer-width", type=int, default=128)
     parser.add_argument("--real-size", action="store_true", help="the base at pi05's real size (see above)")
     args = parser.parse_args()
+
+    import torch
+
     warmup = args.warmup if args.warmup is not None else (1 if args.real_size else 3)
 
     from lerobot.configs import FeatureType, PolicyFeature
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     from lerobot_prefflow.data.synthetic import write_synthetic_pairs_dataset
+    from lerobot_prefflow.feature_cache import ConditioningCache
     from lerobot_prefflow.policies.pi05_small.checkpoint import write_pi05_small_checkpoint
     from lerobot_prefflow.policies.prefflow.configuration_prefflow import PrefflowConfig
     from lerobot_prefflow.policies.prefflow.modeling_prefflow import PrefflowPolicy
@@ -95,7 +103,8 @@ def main() -> None:
     without = run(policy, plain_batches, args.uncached_steps or args.steps, warmup)
     policy.scorer.load_state_dict(initial)
     with_cache = run(policy, cached_batches, args.steps, warmup)
-    cache = policy._feature_cache
+    (cache_dir,) = [d for d in (work / "cache").iterdir() if (d / "meta.json").is_file()]  # the one built here
+    cache = ConditioningCache(cache_dir)
     print_table(f"Scorer training, batch {args.batch_size}, base {label}, scorer width {args.scorer_width}, "
                 f"{torch.get_num_threads()} threads",
                 ["", "steps/s", "s/step", "ratio"],

@@ -220,7 +220,7 @@ SPLIT_SPECS: dict[str, SplitSpec] = {
         start_z_range=(0.015, 0.025),
         start_yaw_range=math.radians(6.0),
         # Calibrated per task so that each task's sim base, sampled as prefflow-bench deploys it (1 flow step),
-        # succeeds in 55-75 % of validation episodes (benchmarks/calibrate_deploy_bias.py; docs/results.md §2f):
+        # succeeds in 55-75 % of validation episodes (configs/sweeps/deploy_bias.json; docs/results.md §2f):
         # ethernet 24/40, usb 21/40, sata 28/40, charger 27/40.
         port_estimate_bias=(0.44e-3, -0.31e-3, math.radians(0.62)),
         port_estimate_noise=(0.15e-3, math.radians(0.3)),
@@ -235,7 +235,7 @@ SPLIT_SPECS: dict[str, SplitSpec] = {
 # board's corner. At ``deploy_cells`` each cell's detector is biased along its own diagonal, so the four needed
 # corrections cancel on average (a constant offset learned over all takeovers is about zero) and only a correction
 # that reads the cameras closes the gap. The magnitude is calibrated like ``deploy``'s
-# (benchmarks/calibrate_cell_bias.py): USB only so far, the other tasks reuse deploy's multiples (README).
+# (configs/sweeps/cell_bias.json): USB only so far, the other tasks reuse deploy's multiples (README).
 CELL_BIAS_XY = 0.34e-3
 CELL_BIAS_YAW = math.radians(0.51)
 
