@@ -139,14 +139,9 @@ def part_b(tmp: Path) -> None:
 
     datasets.disable_progress_bars()  # loading a dataset in (a) turned them back on
     swaps = {"none (LeRobot 0.7.1 as is)": contextlib.nullcontext}
-    # The pairs writer's swap is private (`data.writer._single_frame_stats_fix`); its row needs a public name.
-    from lerobot_prefflow.data import writer
+    from lerobot_prefflow.data.writer import single_frame_stats_fix
 
-    if hasattr(writer, "single_frame_stats_fix"):
-        swaps["pairs writer's single_frame_stats_fix"] = writer.single_frame_stats_fix
-    else:
-        print("\n(the pairs writer's swap row is skipped: lerobot_prefflow.data.writer has no public "
-              "`single_frame_stats_fix`; tests/test_data_stats.py covers the swap itself)")
+    swaps["pairs writer's single_frame_stats_fix"] = single_frame_stats_fix
     print("\n(b) feature `chunk` of shape (10, 4): episodes of the given lengths, save_episode + finalize\n")
     print("| episode lengths | stats swap | result |")
     print("|---|---|---|")

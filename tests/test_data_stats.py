@@ -122,13 +122,13 @@ def _chunk_dataset(root, lengths, swap):
 
 def test_single_frame_episode_of_a_chunk_feature_needs_the_writer_swap(tmp_path):
     """LeRobot 0.7.1's `get_feature_stats` still gives (K, A) stats for a 1-frame (1, K, A) episode and (A,) stats
-    otherwise, so `aggregate_stats` fails. If the first part stops raising, drop `_single_frame_stats_fix`."""
-    from lerobot_prefflow.data.writer import _single_frame_stats_fix
+    otherwise, so `aggregate_stats` fails. If the first part stops raising, drop `single_frame_stats_fix`."""
+    from lerobot_prefflow.data.writer import single_frame_stats_fix
 
     with pytest.raises(ValueError, match="same shape"):
         _chunk_dataset(tmp_path / "plain", [1, 3], contextlib.nullcontext)
 
-    chunks = _chunk_dataset(tmp_path / "swapped", [1, 3], _single_frame_stats_fix)
+    chunks = _chunk_dataset(tmp_path / "swapped", [1, 3], single_frame_stats_fix)
     stats = json.loads((tmp_path / "swapped" / "meta" / "stats.json").read_text())["chunk"]
     flat = chunks.reshape(-1, 4).astype(np.float64)
     assert np.shape(stats["mean"]) == np.shape(stats["q01"]) == (4,) and stats["count"] == [4]

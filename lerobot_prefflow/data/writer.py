@@ -78,7 +78,7 @@ def _frame(item: dict, cameras, features: dict, human: np.ndarray, robot: np.nda
 
 
 @contextlib.contextmanager
-def _single_frame_stats_fix():
+def single_frame_stats_fix():
     """LeRobot's `get_feature_stats` (0.6.1 and still 0.7.1) reduces an (N, K, A) feature to (A,) stats when N ≥ 2
     but keeps (K, A) when N = 1 (its fewer-than-2-rows path reduces axis 0 only), so a 1-frame episode (a takeover
     segment of exactly K frames) breaks `aggregate_stats` ("all input arrays must have the same shape").
@@ -130,7 +130,7 @@ def write_output(cfg: PairsConfig, takeovers: Source, demos: Source | None, plan
     desc = "writing pairs dataset" if name == "dataset" else f"writing {name.removeprefix('dataset_')} pairs"
     bar = tqdm(total=total, desc=desc, unit="frame", disable=not progress, dynamic_ncols=True)
     by_episode = {ep.episode: ep for ep in takeovers.episodes}
-    with _single_frame_stats_fix():
+    with single_frame_stats_fix():
         try:
             _write_episodes(cfg, takeovers, demos, plan, work, cameras, action_dim, features, ds, bar, by_episode)
         except BaseException:
