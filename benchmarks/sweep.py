@@ -223,12 +223,15 @@ def policy_paths(grid: dict, used: set[str]) -> dict[str, Path]:
 
 
 def check_overrides(cells: list[dict], paths: dict[str, Path]) -> None:
-    """Every override names a field of its checkpoint's config (config.json lists them all)."""
+    """Every override names a field of its checkpoint's config (config.json lists them all) or one of Table IV's
+    controls (`experiments.controls.CONTROL_KEYS`, which wrap the policy)."""
+    from lerobot_prefflow.experiments.controls import CONTROL_KEYS
+
     for cell in cells:
         config = json.loads((paths[cell["policy"]] / "config.json").read_text())
         fields = sorted(set(config) - {"type"})
         for name in cell["overrides"]:
-            if name not in fields:
+            if name not in fields and name not in CONTROL_KEYS:  # Table IV's controls wrap the policy instead
                 near = difflib.get_close_matches(name, fields, n=3)
                 raise GridError(
                     f"cell {cell['index']} ({cell['label']}): {name!r} is not a field of policy {cell['policy']!r} "
@@ -309,6 +312,7 @@ def mm_deg(bias) -> list[float]:
 
 def run_cells(grid: dict, cells: list[dict], paths: dict[str, Path], out: Path) -> list[dict]:
     common.register_plugin()
+    from lerobot_prefflow.experiments.controls import split_controls
     from lerobot_prefflow.experiments.pipeline import deploy_fingerprint, mean_grad_norm_per_flow_step
     from lerobot_prefflow.experiments.stages import StageResult, run_stage
     from lerobot_prefflow.experiments.stats import wilson_interval
@@ -354,9 +358,11 @@ def run_cells(grid: dict, cells: list[dict], paths: dict[str, Path], out: Path) 
                                  for _ in range(batch)]
                 for env in envs[key]:
                     env.episodes = {}
+                config_overrides, wrap = split_controls(overrides)
                 adapter = LeRobotPolicyAdapter(paths[cell["policy"]],
                                                env_config_for(task, cell["split"], grid["image_size"],
-                                                              grid["episode_length"]), overrides=overrides)
+                                                              grid["episode_length"]), overrides=config_overrides,
+                                               wrap=wrap)
                 guided = adapter.policy.record_guidance_stats() if adapter.policy.name == "prefflow" else []
                 start = time.time()
                 result = evaluate_batched(adapter, task, seeds, envs[key])

@@ -46,7 +46,7 @@ class FakeBench:
 
 
 def test_controls_deploy_the_full_scorer_with_overrides(base_dir, pairs_dir, processors, tmp_path):
-    from lerobot_prefflow.controls import mean_pair_difference, normalised_offset
+    from lerobot_prefflow.experiments.controls import mean_pair_difference, normalised_offset
 
     policy = make_policy(base_dir)
     (tmp_path / "scorer").mkdir()

@@ -90,14 +90,14 @@ def test_imports_point_one_way():
 
 
 # Layers, lowest first: a module imports only from its own layer or below (the package's __init__, which
-# registers everything with LeRobot, is exempt). `controls` (the Table IV controls) still shares the policy's layer,
-# since the policy applies them; the house's third pass moves it out of the product.
+# registers everything with LeRobot, is exempt). Table IV's controls live in `experiments` (controls.py,
+# label_flips.py): the policy holds only what a user sets.
 LAYERS = [
-    {"atomic", "extras", "package_data", "quiet", "losses", "guidance_schedule"},
+    {"atomic", "extras", "package_data", "quiet", "losses", "guidance_schedule", "unfinalized"},
     {"backbones", "metrics", "scoring", "scorer", "feature_cache", "inversion"},
     {"base", "guidance"},
     {"data", "hub", "tuning"},
-    {"policies", "controls"},
+    {"policies"},
     {"sim"},
     {"experiments"},
     {"scripts"},

@@ -13,7 +13,7 @@ from lerobot.configs.policies import PreTrainedConfig
 from lerobot.policies.factory import get_policy_class, make_pre_post_processors
 
 from lerobot_prefflow.base import BaseResolutionError
-from lerobot_prefflow.policies.prefflow.modeling_prefflow import PrefflowPolicy, flipped_pairs
+from lerobot_prefflow.policies.prefflow.modeling_prefflow import PrefflowPolicy
 
 from .conftest import ACTION_DIM, make_policy, raw_batch
 
@@ -57,14 +57,6 @@ def test_forward_reports_counts_and_skips_empty_terms(policy, processors):
     assert logs["n_pairs"] == 0 and logs["n_anchors"] == 4
     assert logs["loss_pref"] == 0.0 and logs["loss"] == pytest.approx(policy.config.lambda_zero * logs["loss_zero"])
     loss.backward()
-
-
-def test_label_flips_are_deterministic_and_near_the_fraction():
-    idx = torch.arange(10_000)
-    flips = flipped_pairs(idx, 0.3, seed=0)
-    assert torch.equal(flips, flipped_pairs(idx, 0.3, seed=0))
-    assert abs(flips.float().mean().item() - 0.3) < 0.02
-    assert not flipped_pairs(idx, 0.0, seed=0).any()
 
 
 def test_checkpoint_holds_only_the_scorer_and_reloads(policy, base_dir, tmp_path, processors, batch):
@@ -161,7 +153,7 @@ def test_config_validates_its_knobs():
     from lerobot_prefflow.policies.prefflow.configuration_prefflow import PrefflowConfig
 
     for bad, match in [({"inference_mode": "beam"}, "inference_mode"), ({"scored_steps": 0}, "scored_steps"),
-                       ({"label_flip_fraction": 1.5}, "label_flip_fraction"), ({"guidance_weight": -1}, "guidance"),
+                       ({"guidance_weight": -1}, "guidance"),
                        ({"scorer_width": 30, "scorer_heads": 4}, "divisible"),
                        ({"feature_source": "pixels"}, "feature_source")]:
         with pytest.raises(ValueError, match=match):

@@ -9,7 +9,6 @@ Stages per task, each cached on disk and resumable (see `stages.py`):
 
 from __future__ import annotations
 
-import dataclasses
 import hashlib
 import json
 import logging
@@ -29,6 +28,15 @@ from lerobot_prefflow.sim import SIM_VERSION
 
 from .console import Console, output_to
 from .presets import Preset
+from .stage_files import (  # noqa: F401  (re-exported: the benchmark's scripts and tests import them from here)
+    _last_metrics,
+    _pairs_counts,
+    deploy_fingerprint,
+    episodes_for_data_size,
+    mean_grad_norm_per_flow_step,
+    pair_episode_table,
+    write_deployed_checkpoint,
+)
 from .stages import StageResult, run_stage
 
 logger = logging.getLogger(__name__)
@@ -44,14 +52,15 @@ QGF_ROLLOUT_CAP_FACTOR = 10
 def _file_hash(path: Path) -> str:
     return hashlib.sha256(Path(path).read_bytes()).hexdigest()[:16]
 
-# Scorer variants: (name, lerobot-train --policy.* overrides). "full" is PreferenceFlow.
+# Scorer variants: (name, lerobot-train --policy.* overrides; `label_flips.LABEL_FLIP_KEYS` instead transform the
+# pairs dataset). "full" is PreferenceFlow.
 SCORER_VARIANTS: dict[str, dict] = {
     "full": {},
     "no_cap": {"lambda_cap": 0.0},
     "no_zero": {"lambda_zero": 0.0},
     "pref_only": {"lambda_cap": 0.0, "lambda_zero": 0.0},
     "temporal_sa": {"temporal_self_attention": True},
-    "random_labels": {"label_flip_fraction": 0.5},
+    "random_labels": {"label_flip_fraction": 0.5},  # a dataset transform (label_flips.py), not a policy flag
     "prefix_embeddings": {"feature_source": "prefix_embeddings"},
     "prefix_both": {"feature_source": "prefix_both"},
     # an extension of the paper's objective: another takeover episode's human chunk as a negative at each state
@@ -245,13 +254,12 @@ class Benchmark:
         inputs = {"scorers": {v: r.key for v, r in scorers.items()}, "heldout": heldout.key}
 
         def build(tmp: Path) -> dict:
-            from lerobot_prefflow.scripts.prefflow_tune import build_parser, run
-
             by_path = {str((r.path / "model").resolve()): v for v, r in scorers.items()}
-            args = build_parser().parse_args([*(f"--policy.path={path}" for path in by_path), "--rank_features",
-                                              f"--holdout.root={heldout.path / 'dataset'}", "--progress=false",
-                                              "--policy.device=cpu"])
-            ranking = [{**r, "variant": by_path[r["scorer"]]} for r in run(args)["ranking"]]
+            _run([str(BIN / "prefflow-tune"), *(f"--policy.path={path}" for path in by_path), "--rank_features",
+                  f"--holdout.root={heldout.path / 'dataset'}", "--progress=false", "--policy.device=cpu",
+                  f"--save={tmp / 'tune.json'}"], tmp / "rank.log")
+            ranked = json.loads((tmp / "tune.json").read_text())["ranking"]
+            ranking = [{**r, "variant": by_path[r["scorer"]]} for r in ranked]
             (tmp / "ranking.json").write_text(json.dumps(ranking, indent=2, default=str))
             return {"best": ranking[0]["variant"],
                     "ranking": [{k: r[k] for k in ("variant", "feature_source", "pair_accuracy", "bt_loss")}
@@ -294,15 +302,26 @@ class Benchmark:
                   "batch": p.scorer_batch, "seed": seed, "episodes": episodes, "config": _file_hash(SCORER_CONFIG)}
 
         def build(tmp: Path) -> dict:
+            from .label_flips import LABEL_FLIP_KEYS, write_label_flipped_pairs
+
             args = [f"--config_path={SCORER_CONFIG}", f"--policy.base_path={(base.path / 'model').resolve()}",
                     f"--policy.feature_cache_dir={self.workdir.resolve() / 'feature_cache'}"]
-            args += [f"--policy.{k}={str(v).lower() if isinstance(v, bool) else v}" for k, v in overrides.items()]
+            args += [f"--policy.{k}={str(v).lower() if isinstance(v, bool) else v}" for k, v in overrides.items()
+                     if k not in LABEL_FLIP_KEYS]
             if episodes is not None:
                 args.append(f"--dataset.episodes=[{','.join(map(str, episodes))}]")
-            ckpt = lerobot_train(tmp, pairs.path / "dataset", p.scorer_steps, p.scorer_batch, args, seed, "train",
+            dataset, flips = pairs.path / "dataset", None
+            if overrides.get("label_flip_fraction"):  # the randomised-label control: train on a flipped copy
+                flips = write_label_flipped_pairs(dataset, tmp / "flipped" / "dataset",
+                                                  overrides["label_flip_fraction"], overrides.get("label_flip_seed", 0))
+                dataset = tmp / "flipped" / "dataset"
+            ckpt = lerobot_train(tmp, dataset, p.scorer_steps, p.scorer_batch, args, seed, "train",
                                  threads=SCORER_THREADS)
             (tmp / "model").symlink_to(ckpt.relative_to(tmp))
-            return {"checkpoint": str(ckpt.relative_to(tmp)), "final_metrics": _last_metrics(tmp / "train.log")}
+            info = {"checkpoint": str(ckpt.relative_to(tmp)), "final_metrics": _last_metrics(tmp / "train.log")}
+            if flips is not None:
+                info["label_flips"] = {k: v for k, v in flips.items() if k != "flipped_indices"}
+            return info
 
         return self._stage(f"scorer:{task}:{label}:s{seed}", self._task_dir(task) / "scorers" / f"{label}_s{seed}",
                            inputs, build)
@@ -421,6 +440,8 @@ class Benchmark:
         from lerobot_prefflow.sim.seeds import episode_seeds
         from lerobot_prefflow.sim.takeovers import LeRobotPolicyAdapter, env_config_for
 
+        from .controls import split_controls
+
         p = self.preset
         overrides = overrides or {}
         batch_size = max(1, min(p.eval_batch_size, n_episodes))
@@ -435,9 +456,10 @@ class Benchmark:
         def build(tmp: Path) -> dict:
             envs = [make_env(task, p.deploy_split, p.image_size, p.episode_length) for _ in range(batch_size)]
             try:
+                config_overrides, wrap = split_controls(overrides)  # Table IV's controls wrap the policy
                 adapter = LeRobotPolicyAdapter(model.path / checkpoint, env_config_for(task, p.deploy_split,
                                                                                      p.image_size, p.episode_length),
-                                               overrides=overrides)
+                                               overrides=config_overrides, wrap=wrap)
                 guided = adapter.policy.record_guidance_stats() if adapter.policy.name == "prefflow" else []
                 start = time.time()
                 result = evaluate_batched(adapter, task, episode_seeds(purpose, n_episodes), envs)
@@ -470,98 +492,3 @@ def _logged(build):
             raise RuntimeError(f"{err}\n(the stage's output: {log})") from err
 
     return logged
-
-
-def mean_grad_norm_per_flow_step(chunks: list) -> list[float] | None:
-    """Mean ‖∇F‖ at each flow step over guided chunks' `GuidanceStats` (each episode of a batched chunk counts)."""
-    chunks = [c for c in chunks if c.grad_norms]
-    if not chunks:
-        return None
-    import torch
-
-    steps = len(chunks[0].grad_norms)
-    return [float(torch.cat([c.grad_norms[i].flatten().float() for c in chunks]).nanmean()) for i in range(steps)]
-
-
-def deploy_fingerprint(task: str, split_name: str = "deploy") -> str:
-    """What a deploy-split episode of `task` depends on beyond its seed: the sim version and the split's settings."""
-    from lerobot_prefflow.sim.tasks import get_split
-
-    split = get_split(split_name)
-    # Other tasks' bias multiples do not change this task's episodes: resolve this task's into its bias.
-    shared = asdict(dataclasses.replace(split, task_bias_scale=()))
-    if not shared["cells"]:
-        del shared["cells"]  # single-cell splits keep the key they had before cells existed
-    resolved = {"sim": SIM_VERSION, "split": shared, "bias": split.bias_for(task).tolist()}
-    if split.cells:  # this task's multiple resolved into every cell's bias
-        resolved["cell_bias"] = {c: split.bias_for(task, c).tolist() for c in split.cell_names}
-    blob = json.dumps(resolved, sort_keys=True, default=str)
-    return hashlib.sha256(blob.encode()).hexdigest()[:16]
-
-
-def write_deployed_checkpoint(trained: Path, out: Path, flow_steps: int) -> Path:
-    """`out` = links to every file of the checkpoint `trained`, with `num_inference_steps` set in its configs."""
-    trained = Path(trained).resolve()
-    out.mkdir(parents=True)
-    for src in sorted(trained.iterdir()):
-        dst = out / src.name
-        if src.name in ("config.json", "train_config.json"):
-            cfg = json.loads(src.read_text())
-            (cfg["policy"] if src.name == "train_config.json" else cfg)["num_inference_steps"] = flow_steps
-            dst.write_text(json.dumps(cfg, indent=4))
-        else:
-            # Relative, so the workdir can move; `out` sits at the same depth as the base stage's folders.
-            dst.symlink_to(os.path.relpath(src, out.resolve()))
-    return out
-
-
-def _pairs_counts(root: Path) -> dict:
-    from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
-
-    import numpy as np
-    import pandas as pd
-
-    meta = LeRobotDatasetMetadata(f"local/{root.name}", root=root)
-    roles = np.concatenate([pd.read_parquet(f, columns=["observation.prefflow.role"])["observation.prefflow.role"]
-                            .map(lambda v: float(np.asarray(v).reshape(-1)[0])).to_numpy()
-                            for f in sorted((root / "data").rglob("*.parquet"))])
-    return {"pairs": int((roles == 1.0).sum()), "anchors": int((roles == 2.0).sum()),
-            "episodes": meta.total_episodes, "frames": meta.total_frames}
-
-
-def pair_episode_table(root: Path) -> dict[int, tuple[float, int]]:
-    """Output episode → (role, source episode) of a pairs dataset (role 1 = pairs, 2 = anchors)."""
-    import numpy as np
-    import pandas as pd
-
-    table: dict[int, tuple[float, int]] = {}
-    cols = ["episode_index", "observation.prefflow.role", "prefflow.source_episode"]
-    for f in sorted((Path(root) / "data").rglob("*.parquet")):
-        df = pd.read_parquet(f, columns=cols)
-        for ep, role, src in zip(*(df[c] for c in cols), strict=True):
-            table.setdefault(int(ep), (float(np.asarray(role).reshape(-1)[0]), int(np.asarray(src).reshape(-1)[0])))
-    return table
-
-
-def episodes_for_data_size(root: Path, n_takeover_episodes: int) -> list[int]:
-    """Pairs-dataset episodes made from the first n takeover episodes, plus every anchor episode."""
-    return sorted(ep for ep, (role, src) in pair_episode_table(root).items()
-                  if role == 2.0 or (role == 1.0 and src < n_takeover_episodes))
-
-
-def _last_metrics(log: Path) -> dict:
-    """The last `key:value` metrics line lerobot-train logged."""
-    lines = [line for line in log.read_text().splitlines() if " loss:" in line and "step:" in line]
-    if not lines:
-        return {}
-    metrics = {}
-    # The line starts with the logger's "file.py:line" prefix; the metrics begin at "step:".
-    line = lines[-1][lines[-1].index("step:"):]
-    for token in line.split(" "):
-        if ":" in token:
-            key, _, value = token.partition(":")
-            try:
-                metrics[key] = float(value.rstrip("%"))
-            except ValueError:
-                continue
-    return metrics

@@ -68,6 +68,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rank_features", type=_bool, nargs="?", const=True, default=False,
                    help="only rank the given scorers by held-out pair accuracy and Bradley–Terry loss")
     p.add_argument("--progress", type=_bool, nargs="?", const=True, default=True, help="tqdm bars (default: true)")
+    p.add_argument("--save", default=None, metavar="JSON",
+                   help="also write what was printed (the ranking, or the grid and its choice) to this JSON file")
     return p
 
 
@@ -250,7 +252,9 @@ def main(argv: list[str] | None = None) -> int:
 
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     try:
-        run(args)
+        result = run(args)
+        if args.save:
+            Path(args.save).write_text(json.dumps(result, indent=2, default=str))
     except (TuningError, FileNotFoundError) as err:
         print(f"prefflow-tune: error: {err}", file=sys.stderr)
         return 2

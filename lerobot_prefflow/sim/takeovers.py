@@ -21,7 +21,7 @@ aligned) or after ``max_segment`` steps; the policy is then ``reset()`` (it repl
 from __future__ import annotations
 
 import json
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Protocol
@@ -218,10 +218,14 @@ class LeRobotPolicyAdapter:
     ``make_policy(cfg, env_cfg=...)`` + ``make_pre_post_processors(...)`` with the device override, the env's
     ``get_env_processors()``, ``preprocess_observation`` + ``task``, ``select_action`` under ``inference_mode``.
     ``overrides`` are policy config fields set as ``lerobot-eval --policy.<name>=<value>`` sets them (e.g.
-    ``{"guidance_weight": 0.5}``), so the config is validated with them before the policy is built.
+    ``{"guidance_weight": 0.5}``), so the config is validated with them before the policy is built. ``wrap``, when
+    given, is called on the loaded policy and its result is what runs: an experiment changes a deployed policy
+    there without a config field (e.g. Table IV's controls, ``lerobot_prefflow.experiments.controls``). It must keep
+    ``select_action``, ``predict_action_chunk``, ``reset``, ``eval`` and ``config``.
     """
 
-    def __init__(self, policy_path: str | Path, env_cfg, device: str = "cpu", overrides: dict | None = None):
+    def __init__(self, policy_path: str | Path, env_cfg, device: str = "cpu", overrides: dict | None = None,
+                 wrap: Callable | None = None):
         import torch  # noqa: F401
         from lerobot.configs.policies import PreTrainedConfig
         from lerobot.envs import make_env_pre_post_processors
@@ -229,11 +233,17 @@ class LeRobotPolicyAdapter:
         from lerobot.utils.import_utils import register_third_party_plugins
 
         register_third_party_plugins()
-        cfg = PreTrainedConfig.from_pretrained(str(policy_path), cli_overrides=cli_overrides(overrides or {}))
+        # The checkpoint type's own loader (prefflow's migrates an older config.json's removed fields).
+        config_json = Path(policy_path) / "config.json"
+        policy_type = json.loads(config_json.read_text()).get("type") if config_json.is_file() else None
+        loader = PreTrainedConfig.get_choice_class(policy_type) if policy_type else PreTrainedConfig
+        cfg = loader.from_pretrained(str(policy_path), cli_overrides=cli_overrides(overrides or {}))
         cfg.pretrained_path = Path(policy_path)
         cfg.device = device
         self.cfg = cfg
         self.policy = make_policy(cfg=cfg, env_cfg=env_cfg)
+        if wrap is not None:
+            self.policy = wrap(self.policy)
         self.policy.eval()
         self.preprocessor, self.postprocessor = make_pre_post_processors(
             policy_cfg=cfg,

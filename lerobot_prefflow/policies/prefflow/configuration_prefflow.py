@@ -4,6 +4,7 @@ Defaults follow the paper where it states them (K = 10 scored steps, 10 executed
 with the base's step count); the rest are starting points to tune on validation episodes.
 """
 
+import logging
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -14,6 +15,43 @@ from lerobot.policies.rtc.configuration_rtc import RTCConfig
 from ...backbones.protocol import FEATURE_SOURCES, FeatureSource
 from ...data.schema import TRAINING_ONLY_PREFIX
 from ...guidance_schedule import SCHEDULES, GuidanceSchedule
+
+logger = logging.getLogger(__name__)
+
+# Fields that existed only for the paper's experiments and moved out of the policy (docs/flags.md, "Removed
+# flags"): name → (its default, where it went). A checkpoint whose config.json holds one at its default, or a
+# training-only one at any value, loads with a warning; one that would change how the policy acts refuses.
+REMOVED_FIELDS: dict[str, tuple[object, str]] = {
+    "label_flip_fraction": (0.0, "a pairs-dataset transform: lerobot_prefflow.experiments.label_flips."
+                                 "write_label_flipped_pairs (prefflow-bench's `random_labels` scorer variant)"),
+    "label_flip_seed": (0, "the `seed` of lerobot_prefflow.experiments.label_flips.write_label_flipped_pairs"),
+    "action_offset": (None, "a policy wrapper: lerobot_prefflow.experiments.controls.ConstantCorrection(policy, "
+                            "offset, scale), e.g. LeRobotPolicyAdapter(..., wrap=...)"),
+    "action_offset_scale": (1.0, "the `scale` of lerobot_prefflow.experiments.controls.ConstantCorrection"),
+    "shuffle_context": (False, "a policy wrapper: lerobot_prefflow.experiments.controls.shuffled_context(policy), "
+                               "e.g. LeRobotPolicyAdapter(..., wrap=shuffled_context)"),
+}
+TRAINING_ONLY_REMOVED = ("label_flip_fraction", "label_flip_seed")  # the weights hold their effect already
+_warned_removed: set[str] = set()
+
+
+def migrate_removed_fields(raw: dict, where: str = "config.json") -> dict:
+    """`raw` (a prefflow config as a dict) without `REMOVED_FIELDS`: each is dropped with a warning when at its
+    default or training-only; a deployment control set to act raises, naming its replacement."""
+    raw = dict(raw)
+    for name, (default, replacement) in REMOVED_FIELDS.items():
+        if name not in raw:
+            continue
+        value = raw.pop(name)
+        if value != default and name not in TRAINING_ONLY_REMOVED:
+            raise ValueError(f"prefflow: {where} sets `{name}={value}`, a field PrefflowConfig no longer has (it was "
+                             f"an experiment's control). Remove it and use {replacement}; see docs/flags.md.")
+        if name not in _warned_removed:
+            _warned_removed.add(name)
+            logger.warning("prefflow: ignoring `%s=%s` from an older %s: PrefflowConfig no longer has it; it is now "
+                           "%s (docs/flags.md).", name, value, where, replacement)
+    return raw
+
 
 InferenceMode = Literal["guided", "rerank", "base"]
 Objective = Literal["preference", "outcome"]
@@ -63,9 +101,6 @@ class PrefflowConfig(PreTrainedConfig):
     # alone rewards any difference between human and robot chunks, including ones common to every state (press
     # deeper, move slower); this term is won only by reading the state.
     lambda_cross_state: float = 0.0
-    # Randomised-label control (paper Table IV): flip this fraction of pairs, chosen by dataset index and seed.
-    label_flip_fraction: float = 0.0
-    label_flip_seed: int = 0
 
     # --- Sampling --------------------------------------------------------------------------------------------
     inference_mode: InferenceMode = "guided"
@@ -87,13 +122,6 @@ class PrefflowConfig(PreTrainedConfig):
     # example, leave a gripper dim to the base, or probe which dims a scorer's guidance helps.
     guided_dims: list[int] | None = None
     rerank_candidates: int = 5
-    # Table IV's controls (lerobot_prefflow/controls.py). Constant correction: `action_offset_scale · action_offset`
-    # (normalised action units, one per real action dim) is added to every action of every chunk, in any mode
-    # (`inference_mode=base`: no scorer at all). Shuffled context: guidance reads another episode's conditioning,
-    # the batch's rows rotated by one (needs ≥ 2 episodes per batch).
-    action_offset: list[float] | None = None
-    action_offset_scale: float = 1.0
-    shuffle_context: bool = False
     num_inference_steps: int | None = None  # None: the base's own
     # torch.compile each flow step's guidance (∇F, finite check, cap, update) into one graph: 1.4-1.9x cheaper on
     # CPU, at a one-off compile on the first chunk (20 s on 2 cores; a few s per further batch size). Needs a C++
@@ -151,8 +179,6 @@ class PrefflowConfig(PreTrainedConfig):
                 f"prefflow: `scorer_width` ({self.scorer_width}) must be divisible by `scorer_heads` "
                 f"({self.scorer_heads})."
             )
-        if not 0.0 <= self.label_flip_fraction <= 1.0:
-            raise ValueError(f"prefflow: `label_flip_fraction` must be in [0, 1], got {self.label_flip_fraction}.")
         if self.inference_mode not in ("guided", "rerank", "base"):
             raise ValueError(
                 f"prefflow: `inference_mode` must be 'guided', 'rerank' or 'base', got {self.inference_mode!r}."
@@ -171,9 +197,6 @@ class PrefflowConfig(PreTrainedConfig):
                                              or min(self.guided_dims) < 0):
             raise ValueError(f"prefflow: `guided_dims` must list distinct action dims ≥ 0 (or be null for all), got "
                              f"{self.guided_dims}.")
-        if self.shuffle_context and self.inference_mode != "guided":
-            raise ValueError(f"prefflow: `shuffle_context` shuffles what guidance reads; it needs "
-                             f"`inference_mode=guided`, got {self.inference_mode!r}.")
         schedule = self.guidance_schedule_spec()  # raises on an unknown schedule or bad weights
         if self.num_inference_steps is not None:
             schedule.check(self.num_inference_steps)
@@ -187,6 +210,26 @@ class PrefflowConfig(PreTrainedConfig):
             raise ValueError(f"prefflow: `max_guidance_norm` must be > 0 or null, got {self.max_guidance_norm}.")
         if self.num_inference_steps is not None and self.num_inference_steps <= 0:
             raise ValueError(f"prefflow: `num_inference_steps` must be > 0 or null, got {self.num_inference_steps}.")
+
+    @classmethod
+    def from_pretrained(cls, pretrained_name_or_path, **kwargs):
+        """LeRobot's loader, with an older config.json's removed fields migrated first (`migrate_removed_fields`)."""
+        import json
+        import tempfile
+        from pathlib import Path
+
+        path = Path(str(pretrained_name_or_path))
+        if not (path / "config.json").is_file():
+            return super().from_pretrained(pretrained_name_or_path, **kwargs)
+        raw = json.loads((path / "config.json").read_text())
+        if not set(raw) & set(REMOVED_FIELDS):
+            return super().from_pretrained(pretrained_name_or_path, **kwargs)
+        raw = migrate_removed_fields(raw, f"{path}/config.json")
+        with tempfile.TemporaryDirectory() as tmp:
+            (Path(tmp) / "config.json").write_text(json.dumps(raw))
+            config = super().from_pretrained(tmp, **kwargs)
+        config.pretrained_path = path
+        return config
 
     def guidance_schedule_spec(self) -> GuidanceSchedule:
         """The schedule these fields describe (validated: an unknown kind names the valid ones)."""
@@ -244,3 +287,4 @@ class PrefflowConfig(PreTrainedConfig):
     @property
     def reward_delta_indices(self) -> None:
         return None
+

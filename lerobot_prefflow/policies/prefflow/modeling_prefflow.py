@@ -25,7 +25,6 @@ from lerobot.utils.constants import ACTION
 
 from ...backbones.protocol import as_noise_at_1
 from ...backbones.registry import make_backbone
-from ...controls import ContextShuffle, offset_actions
 from ...base import (
     BASE_WEIGHTS,
     BaseResolutionError,
@@ -71,15 +70,6 @@ from .configuration_prefflow import PrefflowConfig
 from .hub_mixin import PrefflowHubMixin
 
 logger = logging.getLogger(__name__)
-
-
-def flipped_pairs(indices: Tensor, fraction: float, seed: int) -> Tensor:
-    """Which pairs get their label reversed in the randomised-label control: a fixed hash of the dataset index,
-    so the same pairs are flipped at every epoch and in every run with the same seed."""
-    if fraction <= 0:
-        return torch.zeros_like(indices, dtype=torch.bool)
-    mixed = (indices.long() * 2654435761 + seed * 40503 + 12345) % (1 << 32)
-    return mixed.double() / float(1 << 32) < fraction
 
 
 @dataclass
@@ -150,9 +140,6 @@ class PrefflowPolicy(PrefflowHubMixin, PreTrainedPolicy):
         except ValueError as err:
             raise ValueError(f"prefflow: {err} (the base samples with {self.backbone.num_inference_steps} steps)") \
                 from err
-        if config.action_offset is not None and len(config.action_offset) != action_dim:
-            raise ValueError(f"prefflow: `action_offset` has {len(config.action_offset)} values but the base acts in "
-                             f"{action_dim} dims; give one offset per action dim.")
         if config.guided_dims is not None and max(config.guided_dims) >= action_dim:
             raise ValueError(f"prefflow: `guided_dims` {config.guided_dims} names dims the base does not have: its "
                              f"actions have {action_dim} dims (0 … {action_dim - 1}).")
@@ -172,7 +159,10 @@ class PrefflowPolicy(PrefflowHubMixin, PreTrainedPolicy):
         self._guidance_log: list[GuidanceStats] | None = None
         self._feature_cache = None
         self._offsets_warned: set[int] = set()
-        self._context_shuffle = ContextShuffle()
+        # What guidance's scorer reads of an encoded observation: None, the observation itself. A callable
+        # (EncodedObservation → EncodedObservation) changes that without a config field, e.g. the shuffled-context
+        # control (lerobot_prefflow/experiments/controls.py).
+        self.scorer_view = None
         self.init_rtc_processor()
         if config.use_feature_cache and dataset_meta is not None:
             self._feature_cache = self._open_feature_cache(resolved, fingerprint, dataset_meta)
@@ -270,13 +260,12 @@ class PrefflowPolicy(PrefflowHubMixin, PreTrainedPolicy):
         return offset
 
     # ----------------------------------------------------------------------------------------------------------
-    def score_batch(self, batch: dict[str, Tensor], *, create_graph: bool, flip_labels: bool, use_cache: bool,
+    def score_batch(self, batch: dict[str, Tensor], *, create_graph: bool, use_cache: bool,
                     clean_anchors: bool = False, noisy_anchors: bool = True,
                     generator: torch.Generator | None = None) -> ScoredBatch:
         """F and ∇ₐF on a preprocessed batch of pairs (role 1) and anchors (role 2), as the objective sees them.
 
-        Pairs are scored in one call (preferred chunks, then rejected); with `flip_labels` the randomised-label
-        control swaps some (`label_flip_fraction`). Anchors get ∇F at a^E (`clean_anchors`) and/or at a^E + ε,
+        Pairs are scored in one call (preferred chunks = human, then rejected = robot). Anchors get ∇F at a^E (`clean_anchors`) and/or at a^E + ε,
         ε ~ N(0, σ_a²) drawn from `generator` (`noisy_anchors`). `create_graph` keeps the gradients differentiable
         w.r.t. the scorer (training); `use_cache` reads the conditioning from the feature cache when there is one.
         """
@@ -294,11 +283,8 @@ class PrefflowPolicy(PrefflowHubMixin, PreTrainedPolicy):
         robot = batch[ROBOT_CHUNK][:, :k].float()
         scored = ScoredBatch(zero=context.sum() * 0.0)  # keeps empty loss terms on the graph
         if pairs.any():
-            flip = flipped_pairs(batch["index"].reshape(-1), cfg.label_flip_fraction, cfg.label_flip_seed) \
-                if flip_labels and cfg.label_flip_fraction > 0 else torch.zeros_like(pairs)
-            flip = flip[pairs].to(human.device)[:, None, None]
             h, r = human[pairs], robot[pairs]
-            preferred, rejected = torch.where(flip, r, h), torch.where(flip, h, r)
+            preferred, rejected = h, r
             ctx, mask = context[pairs], token_mask[pairs]
             scores, grads = score_and_gradient(
                 self.scorer, torch.cat([ctx, ctx]), torch.cat([mask, mask]), torch.cat([preferred, rejected]),
@@ -315,8 +301,7 @@ class PrefflowPolicy(PrefflowHubMixin, PreTrainedPolicy):
                 if found.any():
                     other, _ = score_and_gradient(self.scorer, ctx[found], mask[found], h[partner[found]],
                                                   create_graph=create_graph)
-                    own = torch.where(flip.reshape(-1), scored.rejected_scores, scored.preferred_scores)  # F(s, h)
-                    scored.own_scores = own[found]
+                    scored.own_scores = scored.preferred_scores[found]  # F(s, h)
                     scored.other_scores = other
         if anchors.any():
             ctx, mask, expert = context[anchors], token_mask[anchors], human[anchors]
@@ -341,7 +326,7 @@ class PrefflowPolicy(PrefflowHubMixin, PreTrainedPolicy):
         if cfg.objective == "outcome":
             tokens, token_mask = self.conditioning(batch)
             return self._outcome_loss(batch, self.scorer.project_context(tokens), token_mask)
-        scored = self.score_batch(batch, create_graph=True, flip_labels=True, use_cache=True,
+        scored = self.score_batch(batch, create_graph=True, use_cache=True,
                                   noisy_anchors=cfg.lambda_zero > 0)
         pref_loss = cap_loss = zero_loss = scored.zero
         metrics = PairMetrics(cfg.grad_cap)
@@ -391,7 +376,7 @@ class PrefflowPolicy(PrefflowHubMixin, PreTrainedPolicy):
         try:
             for raw in loader:
                 with torch.enable_grad(), torch.inference_mode(False):
-                    scored = self.score_batch(preprocessor(raw), create_graph=False, flip_labels=False,
+                    scored = self.score_batch(preprocessor(raw), create_graph=False,
                                               use_cache=False, clean_anchors=True, generator=generator)
                 if scored.preferred_scores is not None:
                     metrics.add_pairs(scored.preferred_scores.detach(), scored.rejected_scores.detach(),
@@ -450,8 +435,8 @@ class PrefflowPolicy(PrefflowHubMixin, PreTrainedPolicy):
             chunk = sample_guided_chunk(self.backbone, encoded, self.scorer, self.guidance(), noise=noise,
                                         num_steps=steps, stats=self.last_guidance_stats,
                                         compiled=self._compiled_guidance(), rtc=rtc, offset=offset,
-                                        scorer_encoded=self._context_shuffle(encoded) if cfg.shuffle_context
-                                        else None)
+                                        scorer_encoded=None if self.scorer_view is None
+                                        else self.scorer_view(encoded))
             if self._guidance_log is not None:
                 self._guidance_log.append(self.last_guidance_stats)
             self.non_finite_steps_this_episode += self.last_guidance_stats.non_finite_steps
@@ -460,7 +445,7 @@ class PrefflowPolicy(PrefflowHubMixin, PreTrainedPolicy):
                 logger.warning("prefflow: %d flow steps had a non-finite ∇F and followed the base's own velocity; "
                                "warned once per episode, counted in `non_finite_steps_this_episode`.",
                                self.last_guidance_stats.non_finite_steps)
-        return offset_actions(chunk[:, :, : self.backbone.action_dim], cfg.action_offset, cfg.action_offset_scale)
+        return chunk[:, :, : self.backbone.action_dim]
 
     def guidance(self) -> Guidance:
         """How `predict_action_chunk` guides, from the config (`guidance_weight`, `guidance_schedule`, …)."""
