@@ -53,7 +53,8 @@ def test_the_console_is_short_and_ends_with_both_methods_and_their_intervals(qui
         assert "/4 [" in row and row.endswith("] %"), row
     assert not any(line.strip().startswith(("Intervention BC", "QGF")) for line in lines)
     assert any(line.startswith("report:") and line.endswith("results.md") for line in lines)
-    assert "Svt[info]" in (quick_run / "usb" / "demos" / "stage.log").read_text()  # the encoders' banner went here
+    demos_log = (quick_run / "usb" / "demos" / "stage.log").read_text()
+    assert "Svt[" not in demos_log and "moov atom" not in demos_log  # the encoders print no banner (quiet.py)
 
 
 def test_the_base_is_the_shipped_one_and_the_later_stages_ran(quick_run):

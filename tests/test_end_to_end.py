@@ -77,8 +77,11 @@ def test_trained_checkpoint_reloads_and_samples(trained_scorer):
 
     policy = PrefflowPolicy.from_pretrained(trained_scorer)
     pre, post = make_pre_post_processors(policy.config, pretrained_path=str(trained_scorer))
+    from lerobot_prefflow.sim.configuration import STATE_DIM
+
     raw = raw_batch(2)
     raw["observation.images.side"] = torch.rand(2, 3, 64, 64)
+    raw["observation.state"] = raw["observation.state"][:, :STATE_DIM]  # the sim's schema (the base's)
     with torch.inference_mode():
         action = post(policy.select_action(pre(raw)))
     assert action.shape == (2, 4) and torch.isfinite(action).all()

@@ -42,7 +42,10 @@ FLAGS = [False, False, True, True, True, True]  # a 4-frame takeover at the end 
 # episodes 0 and 1), finalizing it in a `finally` as lerobot-record does; with PF_SIM_ROOT, then records the same
 # with the sim's recorder (`atomic_dataset`) at that root; writes the marker and waits to be stopped.
 RECORD_THEN_STOP = r"""
-import contextlib, os, sys, time
+import contextlib, os, signal, sys, time
+# A child started from a background job inherits SIGINT as ignored (POSIX), and Python then installs no
+# KeyboardInterrupt handler: restore it, as a terminal's Ctrl-C would find it.
+signal.signal(signal.SIGINT, signal.default_int_handler)
 from pathlib import Path
 import numpy as np
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
