@@ -28,7 +28,7 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=20)
     parser.add_argument("--batch-sizes", default="5,10")
     parser.add_argument("--mode", default=None, help="prefflow inference_mode (base, guided, rerank)")
-    parser.add_argument("--guidance-weight", type=float, default=None)
+    parser.add_argument("--guidance-weight", dest="weight", type=float, default=None, help="--policy.guidance.weight")
     parser.add_argument("--json", default=None)
     args = parser.parse_args()
 
@@ -38,7 +38,7 @@ def main() -> None:
     from lerobot_prefflow.sim.takeovers import LeRobotPolicyAdapter, env_config_for, evaluate
 
     overrides = {name: value for name, value in (("inference_mode", args.mode),
-                                                 ("guidance_weight", args.guidance_weight)) if value is not None}
+                                                 ("guidance.weight", args.weight)) if value is not None}
     adapter = LeRobotPolicyAdapter(args.model, env_config_for(args.task, "deploy"), overrides=overrides)
     seeds = episode_seeds("validation", args.episodes)
     rows, results = [], {}

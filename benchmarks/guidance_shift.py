@@ -45,11 +45,11 @@ def main() -> None:
 
     from lerobot_prefflow.sim.seeds import episode_seeds
 
-    env, adapter = open_sim_policy(args, guidance_weight=0.0)
+    env, adapter = open_sim_policy(args, **{"guidance.weight": 0.0})
     sim, policy = env.unwrapped, adapter.policy
-    if not hasattr(policy.config, "guidance_weight"):
+    if not hasattr(policy.config, "guidance"):
         parser.error(f"--policy.path must be a prefflow checkpoint (got type {policy.config.type!r})")
-    policies = {0.0: policy, args.weight: sim_policy(args, guidance_weight=args.weight).policy}
+    policies = {0.0: policy, args.weight: sim_policy(args, **{"guidance.weight": args.weight}).policy}
     k = policy.config.scored_steps
     rows = []
     for seed in episode_seeds("validation", args.episodes):

@@ -2,7 +2,7 @@
 
     python benchmarks/latency.py [--repeats 50] [--batch-sizes 1,4,16] [--threads 2] [--no-compile]
 
-"guided+compile" is `compile_guidance=True`; its one-off compile happens in the warm-up and is reported apart.
+"guided+compile" is `guidance.compile=True`; its one-off compile happens in the warm-up and is reported apart.
 "prefix" is the base's prefix pass alone (`PI05Backbone.encode`); "5× steps" is what reranking would cost if its
 5 candidates' flow steps took 5 times the base's, i.e. (prefix + 5 · (base − prefix)) / base: the floor for
 reranking once the CPU is saturated, since the prefix is shared but the candidates' arithmetic is not.
@@ -33,6 +33,8 @@ def main() -> None:
 
     import torch
 
+    from lerobot_prefflow.guidance_config import GuidanceConfig
+
     if args.threads:
         torch.set_num_threads(args.threads)
     # One policy per sampling mode, each built with its config (the same base folder, the same seeded scorer).
@@ -41,7 +43,7 @@ def main() -> None:
                 ("guided", False): policy,
                 ("rerank", False): small_setup(workdir, inference_mode="rerank")[1]}
     if not args.no_compile:
-        policies[("guided", True)] = small_setup(workdir, compile_guidance=True)[1]
+        policies[("guided", True)] = small_setup(workdir, guidance=GuidanceConfig(compile=True))[1]
     rows, results, compile_s = [], {}, {}
     for bs in map(int, args.batch_sizes.split(",")):
         batch = pre(raw_batch(bs))

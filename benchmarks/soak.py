@@ -153,19 +153,20 @@ def build_policy(args, base: Path, action_dim: int, shapes: dict, task: str):
     if args.policy_path:
         from lerobot_prefflow import load_scorer
 
-        overrides = {"max_guidance_norm": args.max_guidance_norm} if args.max_guidance_norm else {}
+        overrides = {"guidance": {"max_norm": args.max_norm}} if args.max_norm else {}
         policy, pre, _ = load_scorer(args.policy_path, base_path=str(args.base) if args.base else None,
                                      device=device, **overrides)
         return policy, pre, {"scorer": str(args.policy_path), "train_losses": None}
     from lerobot.configs import FeatureType, PolicyFeature
 
+    from lerobot_prefflow.guidance_config import GuidanceConfig
     from lerobot_prefflow.policies.prefflow.configuration_prefflow import PrefflowConfig
     from lerobot_prefflow.policies.prefflow.modeling_prefflow import PrefflowPolicy
     from lerobot_prefflow.policies.prefflow.processor_prefflow import make_prefflow_pre_post_processors
 
     torch.manual_seed(args.seed)
     config = PrefflowConfig(base_path=str(base), device=device, push_to_hub=False,
-                            max_guidance_norm=args.max_guidance_norm,
+                            guidance=GuidanceConfig(max_norm=args.max_norm),
                             output_features={"action": PolicyFeature(FeatureType.ACTION, (action_dim,))})
     policy = PrefflowPolicy(config)
     pre, _ = make_prefflow_pre_post_processors(config)
@@ -250,7 +251,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--base", type=Path, default=None,
                         help="the base (default: the shipped USB base; with --policy.path: the scorer's own)")
     parser.add_argument("--train-steps", type=int, default=20, help="steps of the scorer trained here")
-    parser.add_argument("--max-guidance-norm", type=float, default=None)
+    parser.add_argument("--max-guidance-norm", dest="max_norm", type=float, default=None,
+                        help="--policy.guidance.max_norm")
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     parser.add_argument("--seed", type=int, default=0)
@@ -301,7 +303,7 @@ def main(argv: list[str] | None = None) -> int:
         "description": "benchmarks/soak.py: guided inference (and the base alone) on the shipped USB base",
         "command": "python benchmarks/soak.py " + " ".join(argv if argv is not None else sys.argv[1:]),
         "base": str(policy.config.base_path), "base_fingerprint": policy.config.base_fingerprint, **scorer_info,
-        "guidance_weight": policy.config.guidance_weight, "max_guidance_norm": policy.config.max_guidance_norm,
+        "guidance": {"weight": policy.config.guidance.weight, "max_norm": policy.config.guidance.max_norm},
         "device": str(device), "torch_threads": torch.get_num_threads(), "torch": torch.__version__,
         "machine": platform.machine(), "cpu_count": os.cpu_count(), "setup_s": round(setup_s, 1),
         "window_chunks": args.window, "results": results,

@@ -30,12 +30,13 @@ Grid JSON (every key optional except what a run needs; the CLI flags of the same
      "oracle_offset": false,                  add the true detector correction to every action (privileged)
      "params": {"lam": null},                 "$lam" in overrides and stage paths; --set lam=2 (null: required)
      "constant_offset": {"scorer": "<stage>", "pairs": "<stage>"},   defines "$constant_offset" (Table IV's)
-     "overrides": [{"guidance_weight": 0}, {"guidance_weight": 1, "guidance_schedule": "ramp"},
+     "overrides": [{"guidance.weight": 0}, {"guidance.weight": 1, "guidance.schedule": "ramp"},
                    {"label": "frozen", "policy": "base", "overrides": {}}],
-     "plot": {"x": "guidance_weight", "series": "flow_steps", "log_x": false}}
+     "plot": {"x": "guidance.weight", "series": "flow_steps", "log_x": false}}
 
-An override dict holds policy config fields (`guidance_weight`, `guidance_schedule`, `inference_mode`, ...); an
-unknown field is refused before anything runs, naming the checkpoint's fields. `$task` and `$split` are always
+An override dict holds policy config fields as `--policy.<name>` names them (`guidance.weight`,
+`guidance.schedule`, `inference_mode`, ...); an unknown field is refused before anything runs, naming the
+checkpoint's fields. `$task` and `$split` are always
 defined. Rows with the most successes are marked; ties go to the earlier row (list the conservative one first).
 """
 
@@ -223,14 +224,19 @@ def policy_paths(grid: dict, used: set[str]) -> dict[str, Path]:
 
 
 def check_overrides(cells: list[dict], paths: dict[str, Path]) -> None:
-    """Every override names a field of its checkpoint's config (config.json lists them all) or one of Table IV's
-    controls (`experiments.controls.CONTROL_KEYS`, which wrap the policy)."""
+    """Every override names a field of its checkpoint's config (config.json lists them all; `guidance.<name>` for
+    prefflow's nested guidance, an older checkpoint's flat fields read as nested) or one of Table IV's controls
+    (`experiments.controls.CONTROL_KEYS`, which wrap the policy)."""
     from lerobot_prefflow.experiments.controls import CONTROL_KEYS
+    from lerobot_prefflow.guidance_config import nest_flat_fields, renamed_flags_error
 
     for cell in cells:
-        config = json.loads((paths[cell["policy"]] / "config.json").read_text())
-        fields = sorted(set(config) - {"type"})
+        config, _ = nest_flat_fields(json.loads((paths[cell["policy"]] / "config.json").read_text()))
+        nested = {f"guidance.{k}" for k in config.get("guidance") or {}}
+        fields = sorted((set(config) - {"type", "guidance"}) | nested)
         for name in cell["overrides"]:
+            if (renamed := renamed_flags_error([f"--{name}"], prefix="--")) is not None:
+                raise GridError(f"cell {cell['index']} ({cell['label']}): {renamed}")
             if name not in fields and name not in CONTROL_KEYS:  # Table IV's controls wrap the policy instead
                 near = difflib.get_close_matches(name, fields, n=3)
                 raise GridError(

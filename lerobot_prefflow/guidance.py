@@ -6,15 +6,18 @@ step i (t = t_i = 1 − i/T):
     â0  = x_t − t·v                           one-Euler-step estimate of the clean chunk
     v'  = v − λ·w_i·∇_a F(s, â0[:, :K, :A])    minus, because dt < 0 moves x along −v
 
-w_i comes from the schedule (`guidance_schedule.py`; the paper's is w_i = 1). v is treated as a constant (no
-gradient through the frozen velocity field: QGF's identity-Jacobian choice) unless `Guidance.through_velocity`
-asks for the gradient of F(â0(x_t)) w.r.t. x_t through v (DPS-style; the step then covers every chunk step).
-That is the NOISE_AT_1 convention of pi05, pi0 and SmolVLA; `guide_velocity` also has the NOISE_AT_0 form
-(â0 = x_t + (1 − t)·v, v' = v + λ·∇F), and a NOISE_AT_0 backbone is sampled time-reversed
-(`backbones.protocol.as_noise_at_1`), since LeRobot's `euler_integrate` runs t from 1 to 0. Only the real action
-dims receive guidance, and by default only the first K steps; λ = 0 (or w_i = 0) returns v untouched, so the
-sampler is then bit-identical to the base's. The loop itself is LeRobot's `euler_integrate`; this
-module only supplies its `denoise_fn`, plus the `posthoc` step on the finished chunk.
+w_i comes from the schedule (`guidance_schedule.py`; the paper's is w_i = 1). Every backbone arrives here in that
+time (NOISE_AT_1, LeRobot's `euler_integrate`'s): `backbones.registry.make_backbone` adapts a NOISE_AT_0 one once,
+time-reversed (`backbones.protocol.as_noise_at_1`). Only the real action dims receive guidance, and by default
+only the first K steps.
+
+One contract (as diffusers' schedulers state `step()`): a `Correction` maps the base's velocity at flow step i to
+the sampled one, `correct(x_t, t, v, step_index) → v'`, and may move the finished chunk (`finish`); `sample_chunk`
+runs `euler_integrate` with the step index and a correction. One unit per update kind, all through
+`apply_guidance`: `NoCorrection` (the base; λ = 0), `CleanEstimateGuidance` (∇F at â0, v held constant: QGF, the
+paper; `guide_velocity`, eager or compiled), `ThroughVelocityGuidance` (∇ of F(â0(x_t)) through the frozen
+velocity field, DPS-style, on every chunk step) and `PosthocStep` (a ← a + λ·∇F(a) after the flow). λ·w_i = 0
+leaves v untouched: the sampler is then bit-identical to the base's.
 
 Real-time chunking (RTC, `lerobot-rollout --inference.type=rtc`). `euler_integrate` wraps the `denoise_fn` in
 `RTCProcessor.denoise_step`, so with RTC each flow step's velocity is
@@ -35,6 +38,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Protocol
 
 import torch
 from torch import Tensor
@@ -42,22 +46,14 @@ from torch import Tensor
 from lerobot.policies.common.flow_matching import euler_integrate
 from lerobot.policies.rtc.modeling_rtc import RTCProcessor
 
-from .backbones.protocol import (
-    NOISE_AT_1,
-    EncodedObservation,
-    FlowBackbone,
-    as_noise_at_1,
-    clean_estimate,
-    noise_level,
-    velocity_sign,
-)
-from .guidance_schedule import GuidanceSchedule, step_index
+from .backbones.protocol import NOISE_AT_1, EncodedObservation, FlowBackbone, clean_estimate
+from .guidance_schedule import GuidanceSchedule
 from .scoring import KeysValues, Scorer, score_and_gradient
 
 
 @dataclass(frozen=True)
 class Guidance:
-    """How a chunk is guided (the policy builds it from `PrefflowConfig`'s fields of the same meaning)."""
+    """How a chunk is guided (the policy builds it from `PrefflowConfig.guidance`, a `GuidanceConfig`)."""
 
     weight: float  # λ ≥ 0
     scored_steps: int  # K
@@ -159,15 +155,26 @@ def guidance_step(grads: Tensor, weight: float | Tensor, max_norm: float | Tenso
     return step, torch.where(finite, norms, torch.nan), finite, clipped
 
 
+def apply_guidance(x: Tensor, grads: Tensor, window: slice, action_dim: int, weight: float | Tensor,
+                   max_norm: float | Tensor | None = None, normalize: bool = False,
+                   sign: float = -1.0) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """x + sign·(λ·∇F, made safe by `guidance_step`) on chunk steps `window` and the real dims: the one update
+    every kind of guidance makes. sign −1 for a velocity (the flow follows it along dt < 0), +1 for an action.
+
+    Returns x' (the shape of x), ‖∇F‖ per sample (NaN where not finite), finite (B,) and clipped (B,) flags.
+    """
+    step, grad_norms, finite, clipped = guidance_step(grads, weight, max_norm, normalize)
+    moved = x.clone()
+    moved[:, window, :action_dim] = x[:, window, :action_dim] + sign * step.to(x.dtype)
+    return moved, grad_norms, finite, clipped
+
+
 def guide_velocity(
     gradient: Callable[[Tensor], Tensor], x_t: Tensor, t: Tensor, v: Tensor, scored_steps: int, action_dim: int,
-    guidance_weight: float | Tensor, max_guidance_norm: float | Tensor | None = None, normalize: bool = False,
-    offset: int = 0, convention: str = NOISE_AT_1,
+    weight: float | Tensor, max_norm: float | Tensor | None = None, normalize: bool = False, offset: int = 0,
 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-    """One flow step's guidance: v' = v − λ·∇F(â0), â0 = x_t − t·v, on chunk steps [o, o + K) and real dims only.
-
-    That is the NOISE_AT_1 form; in general â0 = x_t − σ·s·v and v' = v − s·λ·∇F(â0) (`convention`, see
-    `backbones/protocol.py`): for NOISE_AT_0, â0 = x_t + (1 − t)·v and v' = v + λ·∇F.
+    """One flow step's clean-estimate guidance: v' = v − λ·∇F(â0), â0 = x_t − t·v, on chunk steps [o, o + K) and
+    the real dims only.
 
     `gradient(â0[:, o:o+K, :A])` returns ∇F; v is a constant. λ is a scalar or one weight per real action dim (A,)
     (the schedule's w_i already in it). o = `offset` (0: the first K steps; see `executed_offset`). See
@@ -177,15 +184,12 @@ def guide_velocity(
         v' (B, H, padded_A), ‖∇F‖ per sample (NaN where not finite), finite (B,) and clipped (B,) flags.
     """
     window, a = slice(offset, offset + scored_steps), action_dim
-    clean = clean_estimate(x_t[:, window, :a], t, v[:, window, :a], convention)
-    step, grad_norms, finite, clipped = guidance_step(gradient(clean), guidance_weight, max_guidance_norm, normalize)
-    guided = v.clone()
-    guided[:, window, :a] = v[:, window, :a] - velocity_sign(convention) * step.to(v.dtype)
-    return guided, grad_norms, finite, clipped
+    grads = gradient(clean_estimate(x_t[:, window, :a], t, v[:, window, :a]))
+    return apply_guidance(v, grads, window, a, weight, max_norm, normalize)
 
 
 class CompiledGuidance:
-    """`guide_velocity` with ∇F as `torch.func.grad`, all in one `torch.compile`d graph, for `compile_guidance`.
+    """`guide_velocity` with ∇F as `torch.func.grad`, all in one `torch.compile`d graph, for `guidance.compile`.
 
     On CPU, eager guidance runs the scorer's ~25 small ops, their backward and ~15 ops around them one by one, and
     that dispatch overhead, not arithmetic, is its cost (docs/benchmarks.md). One graph fuses all of it. λ and the
@@ -211,15 +215,14 @@ class CompiledGuidance:
         self._step = torch.compile(step, dynamic=False, fullgraph=True)
 
     def __call__(self, x_t: Tensor, t: Tensor, v: Tensor, scored_steps: int, action_dim: int,
-                 guidance_weight: float | Tensor, max_guidance_norm: float | None, context: Tensor,
+                 weight: float | Tensor, max_norm: float | None, context: Tensor,
                  context_mask: Tensor, keys_values: KeysValues | None,
                  normalize: bool = False, offset: int = 0) -> tuple[Tensor, Tensor, Tensor, Tensor]:
         kv_flat = [kv for pair in keys_values for kv in pair] if keys_values is not None else []
         with torch.inference_mode(False), torch.enable_grad():
-            weight = torch.as_tensor(guidance_weight, dtype=v.dtype, device=v.device)
+            weight = torch.as_tensor(weight, dtype=v.dtype, device=v.device)
             # No cap is a cap at infinity: the scale is then exactly 1, so the step is unchanged.
-            max_norm = torch.tensor(float("inf") if max_guidance_norm is None else max_guidance_norm,
-                                    device=v.device)
+            max_norm = torch.tensor(float("inf") if max_norm is None else max_norm, device=v.device)
             return self._step(x_t, t, v, weight, max_norm, scored_steps, action_dim, normalize, offset, context,
                               context_mask, *kv_flat)
 
@@ -240,18 +243,18 @@ class ScorerView:
         return preference_gradient(self.scorer, self.context, self.mask, actions, self.keys_values)
 
     def gradient_through_velocity(self, backbone: FlowBackbone, encoded: EncodedObservation, x_t: Tensor,
-                                  t: Tensor, scored_steps: int, offset: int = 0) -> tuple[Tensor, Tensor]:
-        """v(x_t, t) and ∇_{x_t} F(â0[:, o:o+K]), â0 = x_t − t·v(x_t, t), on the real dims, (B, H, A): autograd
-        through the frozen velocity field (its parameters stay frozen; only x_t is differentiated)."""
+                                  t: Tensor, scored_steps: int, offset: int = 0) -> Tensor:
+        """∇_{x_t} F(â0[:, o:o+K]), â0 = x_t − t·v(x_t, t), on the real dims, (B, H, A): autograd through the frozen
+        velocity field (its parameters stay frozen; only x_t is differentiated)."""
         window, a = slice(offset, offset + scored_steps), backbone.action_dim
         with torch.inference_mode(False), torch.enable_grad():
             x = x_t.detach().clone().requires_grad_(True)
             t = t.detach().clone()
             v = backbone.velocity(encoded, x, t)
-            clean = clean_estimate(x[:, window, :a], t, v[:, window, :a], backbone.time_convention)
+            clean = clean_estimate(x[:, window, :a], t, v[:, window, :a])
             score = self.scorer(self.context, self.mask, clean, keys_values=self.keys_values).sum()
             (grads,) = torch.autograd.grad(score, x)
-        return v.detach(), grads[:, :, :a]
+        return grads[:, :, :a]
 
 
 def _record(stats: GuidanceStats | None, grad_norms: Tensor, finite: Tensor, clipped: Tensor, capped: bool) -> None:
@@ -272,7 +275,102 @@ def _dims_weight(value: float, guidance: Guidance, action_dim: int, device) -> f
     return weight
 
 
-def make_guided_denoise_fn(
+# ------------------------------------------------------------------------------------------------ corrections
+class Correction(Protocol):
+    """What the sampler applies at each flow step i (the index from `euler_integrate(step_aware=True)`, never
+    recovered from t) and, once, to the finished chunk."""
+
+    def correct(self, x_t: Tensor, t: Tensor, v: Tensor, step_index: int) -> Tensor: ...
+
+    def finish(self, chunk: Tensor) -> Tensor: ...
+
+
+class NoCorrection:
+    """The base's own sampler: v and the chunk as they are."""
+
+    def correct(self, x_t: Tensor, t: Tensor, v: Tensor, step_index: int) -> Tensor:
+        return v
+
+    def finish(self, chunk: Tensor) -> Tensor:
+        return chunk
+
+
+NO_CORRECTION = NoCorrection()
+
+
+class _ScheduledGuidance(NoCorrection):
+    """A guided flow step at each i with λ·w_i ≠ 0 (`_guide`); the others keep v and record NaN in `stats`."""
+
+    def __init__(self, view: ScorerView, guidance: Guidance, weights: list[float | Tensor], action_dim: int,
+                 stats: GuidanceStats | None, offset: int):
+        self.view, self.guidance, self.weights, self.action_dim = view, guidance, weights, action_dim
+        self.stats, self.offset = stats, offset
+
+    def correct(self, x_t: Tensor, t: Tensor, v: Tensor, step_index: int) -> Tensor:
+        weight = self.weights[step_index]
+        if not isinstance(weight, Tensor) and weight == 0.0:
+            if self.stats is not None:
+                self.stats.grad_norms.append(torch.full((x_t.shape[0],), torch.nan))
+            return v
+        guided, grad_norms, finite, clipped = self._guide(x_t, t, v, weight)
+        _record(self.stats, grad_norms, finite, clipped, self.guidance.max_norm is not None)
+        return guided
+
+    def _guide(self, x_t: Tensor, t: Tensor, v: Tensor, weight) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        raise NotImplementedError
+
+
+class CleanEstimateGuidance(_ScheduledGuidance):
+    """v' = v − λ·w_i·∇F(â0) on the scored window (`guide_velocity`); `compiled` runs it as one graph."""
+
+    def __init__(self, *args, compiled: CompiledGuidance | None = None):
+        super().__init__(*args)
+        self.compiled = compiled
+
+    def _guide(self, x_t, t, v, weight):
+        g, k, view = self.guidance, self.guidance.scored_steps, self.view
+        if self.compiled is not None:
+            return self.compiled(x_t, t, v, k, self.action_dim, weight, g.max_norm, view.context, view.mask,
+                                 view.keys_values, g.normalize, self.offset)
+        return guide_velocity(view.gradient, x_t, t, v, k, self.action_dim, weight, g.max_norm, g.normalize,
+                              self.offset)
+
+
+class ThroughVelocityGuidance(_ScheduledGuidance):
+    """v' = v − λ·w_i·∇_{x_t}F(â0(x_t)) on every chunk step: ∇ through the frozen velocity field (DPS-style), which
+    takes a velocity pass of its own under autograd (the sampler's v carries no graph)."""
+
+    def __init__(self, *args, backbone: FlowBackbone, encoded: EncodedObservation):
+        super().__init__(*args)
+        self.backbone, self.encoded = backbone, encoded
+
+    def _guide(self, x_t, t, v, weight):
+        g = self.guidance
+        grads = self.view.gradient_through_velocity(self.backbone, self.encoded, x_t, t, g.scored_steps, self.offset)
+        return apply_guidance(v, grads, slice(None), self.action_dim, weight, g.max_norm, g.normalize)
+
+
+class PosthocStep(NoCorrection):
+    """No guidance during the flow; then the finished chunk moves once, a ← a + λ·∇F(a) on steps [o, o + K).
+
+    This is what one-flow-step guidance amounts to (at T = 1, â0 + λ·∇F(â0)), as a step of its own after any
+    sampler (and after RTC's flow). The sign is +: here the action itself moves, not a velocity.
+    """
+
+    def __init__(self, view: ScorerView, guidance: Guidance, action_dim: int, stats: GuidanceStats | None,
+                 offset: int):
+        self.view, self.guidance, self.action_dim, self.stats, self.offset = view, guidance, action_dim, stats, offset
+
+    def finish(self, chunk: Tensor) -> Tensor:
+        g, window, a = self.guidance, slice(self.offset, self.offset + self.guidance.scored_steps), self.action_dim
+        weight = _dims_weight(g.weight, g, a, chunk.device)
+        moved, grad_norms, finite, clipped = apply_guidance(chunk, self.view.gradient(chunk[:, window, :a]), window,
+                                                            a, weight, g.max_norm, g.normalize, sign=1.0)
+        _record(self.stats, grad_norms, finite, clipped, g.max_norm is not None)
+        return moved
+
+
+def guidance_correction(
     backbone: FlowBackbone,
     encoded: EncodedObservation,
     scorer: Scorer,
@@ -282,67 +380,55 @@ def make_guided_denoise_fn(
     compiled: CompiledGuidance | None = None,
     view: ScorerView | None = None,
     offset: int = 0,
-) -> Callable[[Tensor, Tensor], Tensor]:
-    """The `denoise_fn(x_t, t) → v'` that `euler_integrate` calls once per flow step of a `num_steps` sampler.
+) -> Correction:
+    """The `Correction` that `guidance` asks for on a `num_steps` sampler (the schedule is checked against it).
 
-    Steps whose weight λ·w_i is 0 return the base's v untouched (and record NaN in `stats`). `compiled` (a
-    `CompiledGuidance` of this scorer) runs each clean-estimate step as one compiled graph. `offset` o: the scored
-    window is chunk steps [o, o + K) (see the module docstring for RTC).
+    `view` fixes what the scorer reads (default: `encoded`); `compiled` (a `CompiledGuidance` of this scorer)
+    runs each clean-estimate step as one graph; `offset` o: the scored window is chunk steps [o, o + K) (see the
+    module docstring for RTC).
     """
-    backbone = as_noise_at_1(backbone)  # the time of LeRobot's `euler_integrate`, which calls this denoise_fn
-    plain = lambda x_t, t: backbone.velocity(encoded, x_t, t)  # noqa: E731
-    device = encoded.tokens.device
-    weights = [_dims_weight(guidance.weight * w, guidance, backbone.action_dim, device)
-               for w in guidance.schedule.weights(num_steps)]
+    a, device = backbone.action_dim, encoded.tokens.device
+    weights = [_dims_weight(guidance.weight * w, guidance, a, device) for w in guidance.schedule.weights(num_steps)]
+    if guidance.active and guidance.schedule.posthoc:
+        return PosthocStep(view or ScorerView(scorer, encoded), guidance, a, stats, offset)
     if not any(isinstance(w, Tensor) or w != 0.0 for w in weights):
-        return plain  # λ = 0, or a schedule without flow steps (posthoc): pi05's own sampler, bit for bit
-
-    k, a = guidance.scored_steps, backbone.action_dim
-    view = view or ScorerView(scorer, encoded)
-    capped = guidance.max_norm is not None
-
-    def guided_velocity(x_t: Tensor, t: Tensor) -> Tensor:
-        weight = weights[step_index(float(noise_level(t.flatten()[:1], backbone.time_convention)), num_steps)]
-        if not isinstance(weight, Tensor) and weight == 0.0:
-            if stats is not None:
-                stats.grad_norms.append(torch.full((x_t.shape[0],), torch.nan))
-            return plain(x_t, t)
-        if guidance.through_velocity:
-            v, grads = view.gradient_through_velocity(backbone, encoded, x_t, t, k, offset)
-            step, grad_norms, finite, clipped = guidance_step(grads, weight, guidance.max_norm, guidance.normalize)
-            guided = v.clone()
-            guided[:, :, :a] = v[:, :, :a] - velocity_sign(backbone.time_convention) * step.to(v.dtype)
-        else:
-            v = plain(x_t, t)  # (B, H, padded_A), frozen
-            if compiled is not None:
-                guided, grad_norms, finite, clipped = compiled(x_t, t, v, k, a, weight, guidance.max_norm,
-                                                               view.context, view.mask, view.keys_values,
-                                                               guidance.normalize, offset)
-            else:
-                guided, grad_norms, finite, clipped = guide_velocity(view.gradient, x_t, t, v, k, a, weight,
-                                                                     guidance.max_norm, guidance.normalize, offset,
-                                                                     backbone.time_convention)
-        _record(stats, grad_norms, finite, clipped, capped)
-        return guided
-
-    return guided_velocity
+        return NO_CORRECTION  # λ = 0, or a schedule that guides no step: pi05's own sampler, bit for bit
+    args = (view or ScorerView(scorer, encoded), guidance, weights, a, stats, offset)
+    if guidance.through_velocity:
+        return ThroughVelocityGuidance(*args, backbone=backbone, encoded=encoded)
+    return CleanEstimateGuidance(*args, compiled=compiled)
 
 
-def posthoc_step(view: ScorerView, chunk: Tensor, guidance: Guidance, action_dim: int,
-                 stats: GuidanceStats | None = None, offset: int = 0) -> Tensor:
-    """The finished chunk moved once along the preference gradient: a ← a + λ·∇F(a) on steps [o, o + K).
+def corrected_denoise_fn(backbone: FlowBackbone, encoded: EncodedObservation,
+                         correction: Correction) -> Callable[[Tensor, Tensor, int], Tensor]:
+    """The `denoise_fn(x_t, t, step_index) → v'` that `euler_integrate(..., step_aware=True)` calls per flow step."""
+    if backbone.time_convention != NOISE_AT_1:
+        raise ValueError(f"prefflow samples in LeRobot's `euler_integrate` time ({NOISE_AT_1}), but this backbone "
+                         f"runs in {backbone.time_convention!r}: build it with `backbones.registry.make_backbone`, "
+                         "or wrap it with `backbones.protocol.as_noise_at_1`.")
+    return lambda x_t, t, step_index: correction.correct(x_t, t, backbone.velocity(encoded, x_t, t), step_index)
 
-    This is what one-flow-step guidance amounts to (at T = 1, â0 + λ·∇F(â0)), as a step of its own after any
-    sampler. The sign is +: here the action itself moves, not the velocity of a flow running toward t = 0.
-    """
-    window = slice(offset, offset + guidance.scored_steps)
-    weight = _dims_weight(guidance.weight, guidance, action_dim, chunk.device)
-    step, grad_norms, finite, clipped = guidance_step(view.gradient(chunk[:, window, :action_dim]), weight,
-                                                      guidance.max_norm, guidance.normalize)
-    _record(stats, grad_norms, finite, clipped, guidance.max_norm is not None)
-    moved = chunk.clone()
-    moved[:, window, :action_dim] = chunk[:, window, :action_dim] + step.to(chunk.dtype)
-    return moved
+
+def make_guided_denoise_fn(backbone: FlowBackbone, encoded: EncodedObservation, scorer: Scorer, guidance: Guidance,
+                           num_steps: int, **kwargs) -> Callable[[Tensor, Tensor, int], Tensor]:
+    """`corrected_denoise_fn` of `guidance_correction(...)` (same arguments): guided sampling in your own loop."""
+    return corrected_denoise_fn(backbone, encoded, guidance_correction(backbone, encoded, scorer, guidance,
+                                                                       num_steps, **kwargs))
+
+
+def sample_chunk(backbone: FlowBackbone, encoded: EncodedObservation, correction: Correction = NO_CORRECTION,
+                 noise: Tensor | None = None, num_steps: int | None = None, rtc: RTCInputs = NO_RTC,
+                 rtc_repeat: int = 1) -> Tensor:
+    """One chunk per observation, (B, H, padded_A), normalised: LeRobot's `euler_integrate` over the base's
+    velocity, corrected at each flow step, then `correction.finish`. `rtc` goes to `euler_integrate` as is, so RTC
+    wraps the corrected velocity (module docstring); `rtc_repeat`: see `RTCInputs.integrate_kwargs`."""
+    if noise is None:
+        noise = backbone.sample_noise(encoded.batch_size, encoded.tokens.device)
+    with torch.no_grad():
+        chunk = euler_integrate(corrected_denoise_fn(backbone, encoded, correction), noise,
+                                num_steps or backbone.num_inference_steps, step_aware=True,
+                                **rtc.integrate_kwargs(repeat=rtc_repeat))
+    return correction.finish(chunk)
 
 
 def sample_guided_chunk(
@@ -358,28 +444,18 @@ def sample_guided_chunk(
     offset: int = 0,
     scorer_encoded: EncodedObservation | None = None,
 ) -> Tensor:
-    """Sample one chunk per observation, (B, H, padded_A), in normalised action coordinates.
+    """Sample one chunk per observation, (B, H, padded_A), in normalised action coordinates, guided by `guidance`.
 
     The scorer reads `scorer_encoded`'s conditioning when given (the shuffled-context control), else `encoded`'s;
-    the base always samples from `encoded`.
-
-    `rtc` goes to `euler_integrate` as is, so RTC wraps the guided velocity (module docstring); `offset` o places
-    the scored window at [o, o + K) (the policy passes `executed_offset(inference_delay)`). A `posthoc` schedule
-    moves the finished chunk after RTC's flow, on the same window.
+    the base always samples from `encoded`. `offset` o places the scored window at [o, o + K) (the policy passes
+    `executed_offset(inference_delay)`).
     """
     num_steps = num_steps or backbone.num_inference_steps
-    if noise is None:
-        noise = backbone.sample_noise(encoded.batch_size, encoded.tokens.device)
     if stats is not None:
         stats.scored_offset = offset
     view = ScorerView(scorer, scorer_encoded if scorer_encoded is not None else encoded) if guidance.active else None
-    denoise_fn = make_guided_denoise_fn(backbone, encoded, scorer, guidance, num_steps, stats, compiled, view,
-                                        offset)
-    with torch.no_grad():
-        chunk = euler_integrate(denoise_fn, noise, num_steps, **rtc.integrate_kwargs())
-    if guidance.active and guidance.schedule.posthoc:
-        chunk = posthoc_step(view, chunk, guidance, backbone.action_dim, stats, offset)
-    return chunk
+    correction = guidance_correction(backbone, encoded, scorer, guidance, num_steps, stats, compiled, view, offset)
+    return sample_chunk(backbone, encoded, correction, noise, num_steps, rtc)
 
 
 def rerank_chunks(
@@ -400,15 +476,10 @@ def rerank_chunks(
     Returns:
         chunks (B, H, padded_A) and all candidate scores (B, N).
     """
-    b, backbone = encoded.batch_size, as_noise_at_1(backbone)
+    b = encoded.batch_size
     repeated = backbone.repeat(encoded, num_candidates)
-    if noise is None:
-        noise = backbone.sample_noise(b * num_candidates, encoded.tokens.device)
+    candidates = sample_chunk(backbone, repeated, NO_CORRECTION, noise, num_steps, rtc, rtc_repeat=num_candidates)
     with torch.no_grad():
-        candidates = euler_integrate(
-            lambda x_t, t: backbone.velocity(repeated, x_t, t), noise, num_steps or backbone.num_inference_steps,
-            **rtc.integrate_kwargs(repeat=num_candidates),
-        )
         context = scorer.project_context(repeated.tokens)
         scores = scorer(context, repeated.mask,
                         candidates[:, offset:offset + scored_steps, : backbone.action_dim])

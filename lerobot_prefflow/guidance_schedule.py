@@ -17,13 +17,17 @@ At T = 1, `constant`, `ramp`, `last` and `posthoc` are the same update: â0 + λ
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Literal, get_args
 
-SCHEDULES = ("constant", "ramp", "last", "custom", "posthoc")
+# The schedule names, listed once: `GuidanceConfig.schedule` is typed by this Literal (so draccus refuses another
+# name on the command line) and `GuidanceSchedule` checks Python callers against it.
+ScheduleKind = Literal["constant", "ramp", "last", "custom", "posthoc"]
+SCHEDULES: tuple[str, ...] = get_args(ScheduleKind)
 
 
 @dataclass(frozen=True)
 class GuidanceSchedule:
-    kind: str = "constant"
+    kind: ScheduleKind = "constant"
     last_steps: int = 1  # n, for `last`
     step_weights: tuple[float, ...] | None = None  # one per flow step, for `custom`
 
@@ -34,7 +38,7 @@ class GuidanceSchedule:
             raise ValueError(f"The `last` schedule guides the last n ≥ 1 flow steps, got n = {self.last_steps}.")
         if self.kind == "custom":
             if not self.step_weights:
-                raise ValueError("The `custom` schedule needs one weight per flow step (`guidance_step_weights`).")
+                raise ValueError("The `custom` schedule needs one weight per flow step (`guidance.step_weights`).")
             if min(self.step_weights) < 0:
                 raise ValueError(f"Guidance step weights must be ≥ 0, got {list(self.step_weights)}.")
 
@@ -46,10 +50,10 @@ class GuidanceSchedule:
         """Refuse a schedule that does not fit a sampler of `num_steps` flow steps."""
         if self.kind == "last" and self.last_steps > num_steps:
             raise ValueError(f"The `last` schedule guides the last {self.last_steps} flow steps, but the sampler takes "
-                             f"{num_steps}. Lower `guidance_last_steps` to ≤ {num_steps} or raise "
+                             f"{num_steps}. Lower `guidance.last_steps` to ≤ {num_steps} or raise "
                              "`num_inference_steps`.")
         if self.kind == "custom" and len(self.step_weights) != num_steps:
-            raise ValueError(f"`guidance_step_weights` has {len(self.step_weights)} weights but the sampler takes "
+            raise ValueError(f"`guidance.step_weights` has {len(self.step_weights)} weights but the sampler takes "
                              f"{num_steps} flow steps; give one weight per step.")
 
     def weights(self, num_steps: int) -> list[float]:
@@ -65,8 +69,3 @@ class GuidanceSchedule:
         if self.kind == "custom":
             return [float(w) for w in self.step_weights]
         return [0.0 for _ in steps]
-
-
-def step_index(t: float, num_steps: int) -> int:
-    """The flow step that starts at time t (t = 1 − i/T), for a `denoise_fn` that only sees t."""
-    return min(num_steps - 1, max(0, round((1.0 - t) * num_steps)))

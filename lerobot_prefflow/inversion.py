@@ -18,8 +18,8 @@ fixed-point iteration, seeded with the plain reverse-Euler guess (velocity read 
 
 It converges when |dt|·Lip_x(v) < 1 (contraction factor ≈ 0.1-0.3 per iteration at dt = 0.1, FlowDAgger's
 docstring); `fp_iters = 0` is plain reverse Euler. Nothing here knows the base: `velocity_fn(x_t, t)` takes t as
-a (B,) float32 tensor, exactly as `euler_integrate` calls its `denoise_fn` (a NOISE_AT_0 backbone goes through
-`backbones.protocol.as_noise_at_1` first).
+a (B,) float32 tensor, exactly as `euler_integrate` calls its `denoise_fn` (`backbones.registry.make_backbone`
+gives every backbone in this time).
 """
 
 from __future__ import annotations

@@ -8,6 +8,7 @@ import torch
 
 from lerobot_prefflow.base import BaseResolutionError, supported_base_config
 from lerobot_prefflow.guidance import Guidance, rerank_chunks, sample_guided_chunk
+from lerobot_prefflow.guidance_config import GuidanceConfig
 
 from .conftest import ACTION_DIM, CAMERAS, STATE_DIM, make_policy, raw_batch
 from .test_guidance import TargetScorer
@@ -47,7 +48,7 @@ def fixed_noise(seed: int = 3) -> torch.Tensor:
 
 
 def test_smolvla_lambda_zero_is_bit_identical_to_smolvlas_sampler(smolvla_dir):
-    policy, batch = prefflow_and_batch(smolvla_dir, guidance_weight=0.0)
+    policy, batch = prefflow_and_batch(smolvla_dir, guidance=GuidanceConfig(weight=0.0))
     assert type(policy.backbone).__name__ == "SmolVLABackbone"
     expected = policy.base.predict_action_chunk(dict(batch), noise=fixed_noise())
     assert torch.equal(policy.predict_action_chunk(batch, noise=fixed_noise()), expected)
@@ -79,7 +80,7 @@ def test_guidance_leaves_smolvlas_kv_cache_intact(smolvla_dir):
 
 
 def test_pi0_lambda_zero_is_bit_identical_to_pi0s_sampler(pi0_dir):
-    policy, batch = prefflow_and_batch(pi0_dir, guidance_weight=0.0)
+    policy, batch = prefflow_and_batch(pi0_dir, guidance=GuidanceConfig(weight=0.0))
     base = policy.base
     assert type(policy.backbone).__name__ == "PI0Backbone"
     images, img_masks = base._preprocess_images(batch)

@@ -69,4 +69,4 @@ def test_controls_deploy_the_full_scorer_with_overrides(base_dir, pairs_dir, pro
     assert overrides == {"inference_mode": "base", "action_offset": out["constant_correction"]["offset"],
                          "action_offset_scale": 1.0}
     assert key2 == "shuffled_context" and model2 is scorer
-    assert overrides2 == {"guidance_weight": 2.0, "shuffle_context": True}
+    assert overrides2 == {"guidance.weight": 2.0, "shuffle_context": True}

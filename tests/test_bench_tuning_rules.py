@@ -28,7 +28,7 @@ MODEL = StageResult("scorer", Path("."), "s", True, {})
 def test_the_lambda_grid_doubles_while_its_largest_value_is_best():
     preset = dataclasses.replace(PRESETS["table1"], guidance_grid=(0.5, 1.0, 2.0))
     peak = 8.0
-    bench = FakeBench(preset, lambda o, c: 1.0 - abs(o["guidance_weight"] - peak) / 100)
+    bench = FakeBench(preset, lambda o, c: 1.0 - abs(o["guidance.weight"] - peak) / 100)
     lam, sweep = choose_lambda(bench, "usb", MODEL, "qgf", list(preset.guidance_grid))
     assert lam == peak and list(sweep) == [0.5, 1.0, 2.0, 4.0, 8.0, 16.0]  # 16 did not rise: stop
     assert all(c[1] == "validation" for c in bench.calls)
@@ -36,12 +36,12 @@ def test_the_lambda_grid_doubles_while_its_largest_value_is_best():
 
 def test_the_grid_stays_as_given_without_extension_or_when_the_top_is_not_best():
     fixed = dataclasses.replace(PRESETS["table1"], guidance_grid=(0.5, 1.0), extend_lambda_grid=False)
-    lam, sweep = choose_lambda(FakeBench(fixed, lambda o, c: o["guidance_weight"]), "usb", MODEL, "p", [0.5, 1.0])
+    lam, sweep = choose_lambda(FakeBench(fixed, lambda o, c: o["guidance.weight"]), "usb", MODEL, "p", [0.5, 1.0])
     assert lam == 1.0 and list(sweep) == [0.5, 1.0]
     ext = dataclasses.replace(fixed, extend_lambda_grid=True)
     lam, sweep = choose_lambda(FakeBench(ext, lambda o, c: 0.5), "usb", MODEL, "p", [0.5, 1.0])
     assert lam == 0.5 and list(sweep) == [0.5, 1.0]  # a tie: the smaller λ, no extension
-    lam, sweep = choose_lambda(FakeBench(ext, lambda o, c: o["guidance_weight"]), "usb", MODEL, "p", [0.5, 1.0])
+    lam, sweep = choose_lambda(FakeBench(ext, lambda o, c: o["guidance.weight"]), "usb", MODEL, "p", [0.5, 1.0])
     assert lam == LAMBDA_CAP and max(sweep) == LAMBDA_CAP  # always rising: stops at the cap
 
 

@@ -45,8 +45,12 @@ def test_the_committed_grids_expand_and_name_config_fields():
 
     from lerobot_prefflow.experiments.controls import CONTROL_KEYS
 
-    # config fields, plus the controls the benchmark applies as policy wrappers (experiments/controls.py)
-    fields = {f.name for cls in (PrefflowConfig, PI05SmallConfig) for f in dataclasses.fields(cls)} | set(CONTROL_KEYS)
+    from lerobot_prefflow.guidance_config import GuidanceConfig
+
+    # config fields (prefflow's guidance ones as `guidance.<name>`), plus the controls the benchmark applies as
+    # policy wrappers (experiments/controls.py)
+    fields = ({f.name for cls in (PrefflowConfig, PI05SmallConfig) for f in dataclasses.fields(cls)}
+              | {f"guidance.{f.name}" for f in dataclasses.fields(GuidanceConfig)} | set(CONTROL_KEYS))
     assert len(GRIDS) >= 8
     for path in GRIDS:
         grid = sweep.load_grid(path)

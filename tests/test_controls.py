@@ -23,6 +23,7 @@ from lerobot_prefflow.experiments.controls import (
 from lerobot_prefflow.experiments.label_flips import flipped_pairs, write_label_flipped_pairs
 from lerobot_prefflow.data.schema import HUMAN_CHUNK, ROBOT_CHUNK, ROLE
 from lerobot_prefflow.guidance import sample_guided_chunk
+from lerobot_prefflow.guidance_config import GuidanceConfig
 
 from .conftest import ACTION_DIM, make_policy, raw_batch
 
@@ -58,8 +59,8 @@ def test_constant_correction_shifts_every_action_by_offset_times_scale(base_dir,
 def test_shuffled_context_guides_with_another_rows_features(base_dir, processors):
     pre, _ = processors
     batch = pre(raw_batch())
-    own = make_policy(base_dir, guidance_weight=2.0)
-    shuffled = shuffled_context(make_policy(base_dir, guidance_weight=2.0))
+    own = make_policy(base_dir, guidance=GuidanceConfig(weight=2.0))
+    shuffled = shuffled_context(make_policy(base_dir, guidance=GuidanceConfig(weight=2.0)))
     assert all(torch.equal(a, b) for a, b in zip(own.scorer.state_dict().values(),
                                                  shuffled.scorer.state_dict().values(), strict=True))
     got = shuffled.predict_action_chunk(batch, noise=_noise(1))
@@ -78,7 +79,7 @@ def test_shuffled_context_guides_with_another_rows_features(base_dir, processors
 def test_shuffled_context_at_lambda_zero_is_the_base(base_dir, processors):
     pre, _ = processors
     batch = pre(raw_batch())
-    policy = shuffled_context(make_policy(base_dir, guidance_weight=0.0))
+    policy = shuffled_context(make_policy(base_dir, guidance=GuidanceConfig(weight=0.0)))
     assert torch.equal(policy.predict_action_chunk(batch, noise=_noise(2)),
                        policy.base.predict_action_chunk(batch, noise=_noise(2)))
     with pytest.raises(ValueError, match="inference_mode=guided"):
@@ -127,9 +128,9 @@ def test_benchmark_overrides_split_into_config_overrides_and_a_wrapper(base_dir)
     assert config == {"inference_mode": "base"}
     wrapped = wrap(make_policy(base_dir, inference_mode="base"))
     assert isinstance(wrapped, ConstantCorrection) and (wrapped.offset, wrapped.scale) == ([0.1, -0.2, 0.0, 0.4], 0.5)
-    config, wrap = split_controls({"guidance_weight": 2.0, "shuffle_context": True})
-    assert config == {"guidance_weight": 2.0} and wrap is shuffled_context
-    assert split_controls({"guidance_weight": 1.0, "shuffle_context": False}) == ({"guidance_weight": 1.0}, None)
+    config, wrap = split_controls({"guidance.weight": 2.0, "shuffle_context": True})
+    assert config == {"guidance.weight": 2.0} and wrap is shuffled_context
+    assert split_controls({"guidance.weight": 1.0, "shuffle_context": False}) == ({"guidance.weight": 1.0}, None)
 
 
 def test_label_flips_are_deterministic_and_near_the_fraction():

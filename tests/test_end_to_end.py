@@ -129,7 +129,7 @@ def test_batched_evaluation_reproduces_one_episode_at_a_time(trained_scorer, sim
 
     length, seeds = 12, [3, 7, 11]
     # "pi05": LeRobot's own PI05Policy, as the frozen base is deployed
-    overrides = {} if mode == "pi05" else {"inference_mode": mode, "guidance_weight": 1.0}
+    overrides = {} if mode == "pi05" else {"inference_mode": mode, "guidance.weight": 1.0}
     adapter = LeRobotPolicyAdapter(sim_base if mode == "pi05" else trained_scorer,
                                    env_config_for("usb", "deploy", 64, length), overrides=overrides)
     envs = [make_env("usb", "deploy", 64, length) for _ in range(2)]

@@ -14,6 +14,7 @@ from lerobot_prefflow.guidance import (
     preference_gradient,
     sample_guided_chunk,
 )
+from lerobot_prefflow.guidance_config import GuidanceConfig
 
 
 class TargetScorer(nn.Module):
@@ -45,11 +46,11 @@ class NaNScorer(TargetScorer):
 def test_lambda_zero_is_bit_identical_to_pi05(policy, batch):
     noise = torch.randn(4, 50, 32, generator=torch.Generator().manual_seed(3))
     expected = policy.base.predict_action_chunk(batch, noise=noise.clone())
-    policy.config.guidance_weight = 0.0
+    policy.config.guidance.weight = 0.0
     try:
         got = policy.predict_action_chunk(batch, noise=noise.clone())
     finally:
-        policy.config.guidance_weight = 1.0
+        policy.config.guidance.weight = 1.0
     assert torch.equal(got, expected)
 
 
@@ -69,17 +70,17 @@ def test_only_first_k_steps_and_real_dims_are_guided(policy, batch):
     backbone = PI05Backbone(policy.base)
     encoded = backbone.encode(batch)
     x_t = torch.randn(4, 50, 32)
-    t = torch.full((4,), 0.6)
+    t = torch.full((4,), 0.6)  # flow step 4 of 10
     base_v = backbone.velocity(encoded, x_t, t)
     guided_fn = make_guided_denoise_fn(backbone, encoded, TargetScorer(torch.ones(1, 10, 4)), Guidance(1.0, 10), 10)
-    delta = guided_fn(x_t, t) - base_v
+    delta = guided_fn(x_t, t, 4) - base_v
     assert delta[:, :10, :4].abs().min() > 0
     assert torch.equal(delta[:, 10:], torch.zeros_like(delta[:, 10:]))
     assert torch.equal(delta[:, :, 4:], torch.zeros_like(delta[:, :, 4:]))
     # v' = v − λ∇F(â0) with â0 = x_t − t·v and ∇F = −2(â0 − target)/K
     clean = x_t - 0.6 * base_v
     expected = base_v[:, :10, :4] - 1.0 * (-2.0 * (clean[:, :10, :4] - 1.0) / 10)
-    assert torch.allclose(guided_fn(x_t, t)[:, :10, :4], expected, atol=1e-5)
+    assert torch.allclose(guided_fn(x_t, t, 4)[:, :10, :4], expected, atol=1e-5)
 
 
 def test_guidance_works_inside_inference_mode(policy, batch):
@@ -113,7 +114,7 @@ def test_guidance_norm_cap(policy, batch):
     stats = GuidanceStats()
     fn = make_guided_denoise_fn(backbone, encoded, TargetScorer(torch.ones(1, 10, 4), 100.0),
                                 Guidance(1.0, 10, max_norm=0.1), 10, stats=stats)
-    delta = fn(x_t, t) - backbone.velocity(encoded, x_t, t)
+    delta = fn(x_t, t, 5) - backbone.velocity(encoded, x_t, t)
     assert delta.flatten(1).norm(dim=1).max().item() == pytest.approx(0.1, rel=1e-4)
     assert stats.clipped_steps == 4
 
@@ -154,16 +155,16 @@ def test_rerank_returns_the_best_candidate(policy, batch):
 
 @pytest.mark.skipif(shutil.which("c++") is None and shutil.which("g++") is None, reason="needs a C++ compiler")
 def test_compiled_guidance_matches_eager_autograd(policy, batch):
-    """`compile_guidance=True` gives the same guided chunk as eager autograd (to float precision)."""
+    """`guidance.compile=True` gives the same guided chunk as eager autograd (to float precision)."""
     noise = torch.randn(4, 50, 32, generator=torch.Generator().manual_seed(5))
     with torch.inference_mode():  # as lerobot-eval calls it
         eager = policy.predict_action_chunk(batch, noise=noise.clone())
-        policy.config.compile_guidance = True
+        policy.config.guidance.compile = True
         try:
             compiled = policy.predict_action_chunk(batch, noise=noise.clone())
             again = policy.predict_action_chunk(batch, noise=noise.clone())
         finally:
-            policy.config.compile_guidance = False
+            policy.config.guidance.compile = False
     assert policy._compiled_step is not None
     assert not torch.equal(eager, policy.base.predict_action_chunk(batch, noise=noise.clone()))  # guidance acted
     torch.testing.assert_close(compiled, eager, rtol=1e-4, atol=1e-5)
@@ -201,28 +202,26 @@ def test_compiled_guidance_step_matches_eager_with_a_cap_and_a_new_weight_withou
     assert counters["stats"]["unique_graphs"] == graphs
 
 
-def test_guided_dims_leave_the_other_dims_to_the_base(policy, batch):
+def test_guidance_dims_leave_the_other_dims_to_the_base(policy, batch):
     backbone = PI05Backbone(policy.base)
     encoded = backbone.encode(batch)
     x_t, t = torch.randn(4, 50, 32), torch.full((4,), 0.6)
     base_v = backbone.velocity(encoded, x_t, t)
     scorer = TargetScorer(torch.ones(1, 10, 4))
-    all_dims = make_guided_denoise_fn(backbone, encoded, scorer, Guidance(1.0, 10), 10)(x_t, t)
-    some = make_guided_denoise_fn(backbone, encoded, scorer, Guidance(1.0, 10, dims=(0, 3)), 10)(x_t, t)
+    all_dims = make_guided_denoise_fn(backbone, encoded, scorer, Guidance(1.0, 10), 10)(x_t, t, 4)
+    some = make_guided_denoise_fn(backbone, encoded, scorer, Guidance(1.0, 10, dims=(0, 3)), 10)(x_t, t, 4)
     assert torch.equal(some[:, :, [1, 2]], base_v[:, :, [1, 2]])
     assert torch.allclose(some[:, :, [0, 3]], all_dims[:, :, [0, 3]], atol=1e-6)
 
 
-def test_guided_dims_are_checked_against_the_config_and_the_base(base_dir):
-    from lerobot_prefflow.policies.prefflow.configuration_prefflow import PrefflowConfig
-
+def test_guidance_dims_are_checked_against_the_config_and_the_base(base_dir):
     from .conftest import make_policy
 
     for bad in ([], [1, 1], [-1]):
-        with pytest.raises(ValueError, match="guided_dims"):
-            PrefflowConfig(base_path=str(base_dir), device="cpu", guided_dims=bad)
+        with pytest.raises(ValueError, match=r"`guidance\.dims`"):
+            GuidanceConfig(dims=bad)
     with pytest.raises(ValueError, match=r"actions have 4 dims \(0 … 3\)"):
-        make_policy(base_dir, guided_dims=[0, 4])
+        make_policy(base_dir, guidance=GuidanceConfig(dims=[0, 4]))
 
 
 def test_guidance_stats_of_every_chunk_are_recorded_on_request(policy, batch):

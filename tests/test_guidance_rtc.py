@@ -19,6 +19,7 @@ from lerobot_prefflow.guidance import (
     make_guided_denoise_fn,
     sample_guided_chunk,
 )
+from lerobot_prefflow.guidance_config import GuidanceConfig
 
 from .conftest import make_policy
 from .test_guidance import TargetScorer
@@ -85,7 +86,8 @@ def test_rtc_corrects_the_guided_velocity_and_guidance_scores_the_executed_windo
     by_hand, dt = noise.clone(), -1.0 / backbone.num_inference_steps
     for i in range(backbone.num_inference_steps):
         time = 1.0 + i * dt
-        v = processor.denoise_step(by_hand, prev, d, time, lambda x, tt=torch.full((2,), time): guided_fn(x, tt))
+        v = processor.denoise_step(by_hand, prev, d, time,
+                                   lambda x, tt=torch.full((2,), time), i=i: guided_fn(x, tt, i))
         by_hand = by_hand + dt * v
     assert torch.equal(both, by_hand)
     # Guidance at offset 0 would fight RTC on steps [0, d) that the queue drops anyway.
@@ -108,7 +110,7 @@ def test_without_a_leftover_rtc_changes_nothing():
 # ----------------------------------------------------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def rtc_policy(base_dir):
-    policy = make_policy(base_dir, scored_steps=10, guidance_weight=0.0)
+    policy = make_policy(base_dir, scored_steps=10, guidance=GuidanceConfig(weight=0.0))
     policy.config.rtc_config = RTCConfig(execution_horizon=10)  # what rollout's context does
     policy.init_rtc_processor()
     return policy
@@ -141,7 +143,7 @@ def test_lambda_zero_with_rtc_is_bit_identical_to_pi05_with_rtc(rtc_policy, base
 
 def test_the_policy_scores_from_the_rtc_delay_and_warns_once_about_another_offset(rtc_policy, batch, caplog):
     noise = torch.randn(4, 50, 32, generator=torch.Generator().manual_seed(9))
-    rtc_policy.config.guidance_weight = 0.5
+    rtc_policy.config.guidance.weight = 0.5
     try:
         with caplog.at_level("WARNING"):
             for _ in range(2):
@@ -153,7 +155,7 @@ def test_the_policy_scores_from_the_rtc_delay_and_warns_once_about_another_offse
         rtc_policy.predict_action_chunk(batch, noise=noise.clone(), inference_delay=4)
         assert rtc_policy.last_guidance_stats.scored_offset == 0
     finally:
-        rtc_policy.config.guidance_weight = 0.0
+        rtc_policy.config.guidance.weight = 0.0
         rtc_policy.config.rtc_config.enabled = True
 
 

@@ -170,11 +170,12 @@ def test_train_push_uploads_scorer_only_then_lerobots_card(trained, base_dir):
 
 
 def test_card_rendering_with_real_values(base_dir):
+    from lerobot_prefflow.guidance_config import GuidanceConfig
     from lerobot_prefflow.policies.prefflow.configuration_prefflow import PrefflowConfig
 
     config = PrefflowConfig(base_path="lerobot/pi05_base", base_revision="a" * 40, base_fingerprint="sha256:" + "b" * 64,
-                            scored_steps=8, guidance_weight=2.5, lambda_cap=0.5, lambda_zero=0.2, grad_cap=3.0,
-                            device="cpu", tags=["franka"])
+                            scored_steps=8, guidance=GuidanceConfig(weight=2.5), lambda_cap=0.5, lambda_zero=0.2,
+                            grad_cap=3.0, device="cpu", tags=["franka"])
     metrics = {"pair_accuracy": 0.875, "score_margin": 1.25, "grad_norm_pairs": 0.42, "frac_above_cap": 0.125,
                "grad_norm_anchors": 0.031, "grad_norm_anchors_noisy": 0.05, "n_pairs": 64, "n_anchors": 32,
                "dataset_repo_id": "alice/pairs", "split": "2 held-out episodes (eval_split=0.1)"}
@@ -197,7 +198,7 @@ def test_card_rendering_with_real_values(base_dir):
     assert "| method | usb | " in text and "| prefflow λ=2.5 | 0.9 | " in text
     assert "Simulated insertion, 50 episodes per task." in text
     assert "@article{tang2026preferenceflow" in text
-    assert "--policy.guidance_weight=2.5" in text
+    assert "--policy.guidance.weight=2.5" in text
 
     flat = render_model_card(config, results={"success_rate": 0.905})
     assert "| success_rate | 0.905 |" in str(flat) and "Not computed for this upload." in str(flat)

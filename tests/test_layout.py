@@ -93,7 +93,7 @@ def test_imports_point_one_way():
 # registers everything with LeRobot, is exempt). Table IV's controls live in `experiments` (controls.py,
 # label_flips.py): the policy holds only what a user sets.
 LAYERS = [
-    {"atomic", "extras", "package_data", "quiet", "losses", "guidance_schedule", "unfinalized"},
+    {"atomic", "extras", "package_data", "quiet", "losses", "guidance_schedule", "guidance_config", "unfinalized"},
     {"backbones", "metrics", "scoring", "scorer", "feature_cache", "inversion"},
     {"base", "guidance"},
     {"data", "hub", "tuning"},

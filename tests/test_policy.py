@@ -153,7 +153,7 @@ def test_config_validates_its_knobs():
     from lerobot_prefflow.policies.prefflow.configuration_prefflow import PrefflowConfig
 
     for bad, match in [({"inference_mode": "beam"}, "inference_mode"), ({"scored_steps": 0}, "scored_steps"),
-                       ({"guidance_weight": -1}, "guidance"),
+                       ({"num_inference_steps": 0}, "num_inference_steps"),
                        ({"scorer_width": 30, "scorer_heads": 4}, "divisible"),
                        ({"feature_source": "pixels"}, "feature_source")]:
         with pytest.raises(ValueError, match=match):

@@ -19,7 +19,7 @@ remote = pytest.importorskip("lerobot.remote_inference")
 def checkpoint(base_dir, tmp_path_factory):
     from lerobot_prefflow.policies.prefflow.processor_prefflow import make_prefflow_pre_post_processors
 
-    policy = make_policy(base_dir, guidance_weight=1.0)
+    policy = make_policy(base_dir)  # guidance.weight = 1.0, the default
     pre, post = make_prefflow_pre_post_processors(policy.config)
     # as lerobot-train leaves a trained checkpoint: every dataset column is an input, the pairs-only ones too
     policy.config.input_features = {

@@ -33,6 +33,7 @@ from lerobot_prefflow.data.schema import (
 )
 from lerobot_prefflow.data.split import choose_holdout, source_episodes
 from lerobot_prefflow.guidance import Guidance
+from lerobot_prefflow.guidance_config import GuidanceConfig
 from lerobot_prefflow.guidance_schedule import GuidanceSchedule
 from lerobot_prefflow.tuning import Candidate, SelectionRule, TuningError, gap_metrics
 
@@ -83,17 +84,16 @@ def test_rule_maximises_gap_within_bounds_and_ties_to_the_smaller_lambda():
 
 
 def test_grid_parsing_and_empty_grid():
-    config = SimpleNamespace(guidance_schedule_spec=lambda: GuidanceSchedule("ramp"), guidance_last_steps=2,
-                             guidance_step_weights=None)
+    config = SimpleNamespace(guidance=GuidanceConfig(schedule="ramp", last_steps=2))
     assert tuning.parse_lambdas("0.5, 1,2,1,0") == [0.5, 1.0, 2.0]
-    assert tuning.parse_schedules(None, config) == [GuidanceSchedule("ramp")]
+    assert tuning.parse_schedules(None, config) == [GuidanceSchedule("ramp", last_steps=2)]  # the config's own
     assert tuning.parse_schedules("last,last:3,posthoc", config) == [
         GuidanceSchedule("last", 2), GuidanceSchedule("last", 3), GuidanceSchedule("posthoc")]
     grid = tuning.make_grid([0.5, 2.0], [GuidanceSchedule("constant"), GuidanceSchedule("posthoc")])
     assert [c.label for c in grid] == ["λ=0 (base)", "λ=0.5 constant", "λ=0.5 posthoc", "λ=2 constant",
                                        "λ=2 posthoc"]
     assert Candidate(3.0, GuidanceSchedule("last", 2)).config_fields() == {
-        "guidance_weight": 3.0, "guidance_schedule": "last", "guidance_last_steps": 2}
+        "weight": 3.0, "schedule": "last", "last_steps": 2}
     for bad, message in (("a", "not a number"), ("-1", "≥ 0")):
         with pytest.raises(TuningError, match=message):
             tuning.parse_lambdas(bad)
@@ -101,7 +101,7 @@ def test_grid_parsing_and_empty_grid():
         tuning.make_grid(tuning.parse_lambdas(""), [GuidanceSchedule()])
     with pytest.raises(TuningError, match="unknown schedule"):
         tuning.parse_schedules("linear", config)
-    with pytest.raises(TuningError, match="guidance_step_weights"):
+    with pytest.raises(TuningError, match=r"guidance\.step_weights"):
         tuning.parse_schedules("custom", config)
 
 
@@ -391,18 +391,19 @@ def test_cli_tunes_on_held_out_pairs_and_writes_the_choice(converted, scorer, ca
 
     d, _ = converted
     before = json.loads((scorer / "config.json").read_text())
-    assert before["guidance_weight"] == 1.0
+    assert before["guidance"]["weight"] == 1.0
     rc = prefflow_tune.main([f"--policy.path={scorer.parent}", f"--holdout.root={d / 'pairs_holdout'}",
                              "--lambdas=0.5,2", "--schedules=constant,posthoc", "--write", "--progress=false"])
     out = capsys.readouterr().out
     assert rc == 0 and "gap closed" in out and "rule: maximise the mean share" in out and "choice: λ=" in out
     record = json.loads((scorer / "tuning.json").read_text())
     after = json.loads((scorer / "config.json").read_text())
-    assert after["guidance_weight"] == record["choice"]["guidance_weight"] != 1.0
-    assert after["guidance_schedule"] == record["choice"]["guidance_schedule"]
-    assert {k: v for k, v in after.items() if not k.startswith("guidance_")} == \
-        {k: v for k, v in before.items() if not k.startswith("guidance_")}
-    assert PreTrainedConfig.from_pretrained(scorer).guidance_weight == record["choice"]["guidance_weight"]
+    assert after["guidance"]["weight"] == record["choice"]["guidance"]["weight"] != 1.0
+    assert after["guidance"]["schedule"] == record["choice"]["guidance"]["schedule"]
+    assert {k: v for k, v in after.items() if k != "guidance"} == {k: v for k, v in before.items() if k != "guidance"}
+    assert {k: v for k, v in after["guidance"].items() if k not in ("weight", "schedule")} == \
+        {k: v for k, v in before["guidance"].items() if k not in ("weight", "schedule")}
+    assert PreTrainedConfig.from_pretrained(scorer).guidance.weight == record["choice"]["guidance"]["weight"]
     assert [c["label"] for c in record["candidates"]] == ["λ=0 (base)", "λ=0.5 constant", "λ=0.5 posthoc",
                                                           "λ=2 constant", "λ=2 posthoc"]
     assert record["grid"] == {"lambdas": [0.5, 2.0], "schedules": ["constant", "posthoc"]}
@@ -435,11 +436,11 @@ def test_card_shows_held_out_tuning(converted, scorer):
             {"label": "λ=8 constant", "gap_closed_mean": 1.4, "overshoot_mean": 0.5, "drift_mean": 0.3,
              "anchor_move_mean": 0.05, "safety": {"clip_share": 0.5}, "feasible": False,
              "violations": ["mean overshoot 0.5 > 0.25"]}],
-        "choice": {"label": "λ=2 constant", "guidance_weight": 2.0, "guidance_schedule": "constant"},
+        "choice": {"label": "λ=2 constant", "guidance": {"weight": 2.0, "schedule": "constant"}},
         "safety": {"per_dim": [{"dim": 0, "name": "x", "p50": 0.01, "p90": 0.02, "max": 0.03}],
                    "clip_share": 0.125, "capped": True, "largest_move": {"value": 0.03, "dim": 0, "chunk_step": 4,
                                                                           "role": "anchor", "episode": 5, "frame": 7}},
-        "checks": {"max_guidance_norm": 0.5, "overlap": {"checked": True}},
+        "checks": {"max_norm": 0.5, "overlap": {"checked": True}},
     }
     config = PreTrainedConfig.from_pretrained(scorer)
     text = str(render_model_card(config, repo_id="alice/scorer", tuning=record))

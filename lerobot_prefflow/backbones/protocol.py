@@ -19,12 +19,12 @@ from torch import Tensor
 # the last layer's hidden states, or both as one sequence (each token twice, embedding then hidden state).
 FeatureSource = Literal["prefix_embeddings", "prefix_hidden_states", "prefix_both"]
 FEATURE_SOURCES: tuple[str, ...] = get_args(FeatureSource)
-# Time conventions. Guidance needs the clean estimate â0 and which way a velocity moves x; both follow from the
-# noise level σ (1 at noise, 0 at the action) and s = dx/dσ ÷ v: â0 = x_t − σ·s·v, and v' = v − s·λ·∇F.
-# x_t = t·noise + (1 − t)·action, sampled from t = 1 to t = 0 with dt = −1/T, v ≈ noise − action: σ = t, s = +1
-# (pi0, pi05, SmolVLA: LeRobot's `policies/common/flow_matching.py`).
+# Time conventions. Everything downstream (guidance, reranking, RTC, the inverter) runs in LeRobot's
+# `euler_integrate` time: x_t = t·noise + (1 − t)·action, sampled from t = 1 to t = 0 with dt = −1/T,
+# v ≈ noise − action, so â0 = x_t − t·v (pi0, pi05, SmolVLA: LeRobot's `policies/common/flow_matching.py`).
 NOISE_AT_1 = "noise_at_1"
-# x_t = (1 − t)·noise + t·action, sampled from t = 0 to t = 1, v ≈ action − noise: σ = 1 − t, s = −1 (GR00T's).
+# x_t = (1 − t)·noise + t·action, sampled from t = 0 to t = 1, v ≈ action − noise (GR00T's): adapted once, in
+# `registry.make_backbone`, by `as_noise_at_1` (time-reversed: t' = 1 − t, v' = −v).
 NOISE_AT_0 = "noise_at_0"
 TIME_CONVENTIONS = (NOISE_AT_1, NOISE_AT_0)
 
@@ -52,7 +52,7 @@ class EncodedObservation:
 class FlowBackbone(Protocol):
     """What PreferenceFlow needs from a frozen flow-matching policy."""
 
-    time_convention: str  # one of TIME_CONVENTIONS (every adapter so far: NOISE_AT_1)
+    time_convention: str  # one of TIME_CONVENTIONS (every adapter so far: NOISE_AT_1); see `as_noise_at_1`
     chunk_size: int  # H, steps per sampled chunk
     padded_action_dim: int  # width of x_t and v (pi05: max_action_dim = 32)
     action_dim: int  # real action dims; the rest is padding and never guided
@@ -82,20 +82,9 @@ def check_time_convention(convention: str) -> str:
     return convention
 
 
-def noise_level(t: Tensor, convention: str) -> Tensor:
-    """σ: 1 at pure noise, 0 at the action, from the backbone's flow time t."""
-    return t if check_time_convention(convention) == NOISE_AT_1 else 1 - t
-
-
-def velocity_sign(convention: str) -> float:
-    """s = dx/dσ ÷ v: +1 when v points from the action to the noise (NOISE_AT_1), −1 otherwise."""
-    return 1.0 if check_time_convention(convention) == NOISE_AT_1 else -1.0
-
-
-def clean_estimate(x_t: Tensor, t: Tensor, v: Tensor, convention: str = NOISE_AT_1) -> Tensor:
-    """â0 = x_t − σ·s·v, the one-Euler-step estimate of the clean chunk; t is (B,)."""
-    sigma = noise_level(t, convention)[:, None, None]
-    return x_t - velocity_sign(convention) * sigma * v
+def clean_estimate(x_t: Tensor, t: Tensor, v: Tensor) -> Tensor:
+    """â0 = x_t − t·v, the one-Euler-step estimate of the clean chunk in NOISE_AT_1 time; t is (B,)."""
+    return x_t - t[:, None, None] * v
 
 
 class TimeReversed:
@@ -118,7 +107,8 @@ class TimeReversed:
 
 
 def as_noise_at_1(backbone: FlowBackbone) -> FlowBackbone:
-    """The backbone in the time convention of LeRobot's `euler_integrate`, which every sampler here uses."""
+    """The backbone in the time convention of LeRobot's `euler_integrate`, which every sampler here uses
+    (`registry.make_backbone` applies it; a hand-built backbone in another time needs it too)."""
     if check_time_convention(backbone.time_convention) == NOISE_AT_1:
         return backbone
     return TimeReversed(backbone)

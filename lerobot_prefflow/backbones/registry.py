@@ -14,6 +14,8 @@ from lerobot.policies.pi0.configuration_pi0 import PI0Config
 from lerobot.policies.pi05.configuration_pi05 import PI05Config
 from lerobot.policies.smolvla.configuration_smolvla import SmolVLAConfig
 
+from .protocol import as_noise_at_1
+
 # family → (its config class, the adapter as "module:class" under lerobot_prefflow.backbones)
 FAMILIES: dict[str, tuple[type, str]] = {
     "pi05": (PI05Config, "pi05:PI05Backbone"),
@@ -41,11 +43,12 @@ def backbone_family(config: PreTrainedConfig) -> str | None:
 
 
 def make_backbone(policy, feature_source: str = "prefix_hidden_states"):
-    """The `FlowBackbone` adapter over a loaded base policy."""
+    """The `FlowBackbone` adapter over a loaded base policy, in LeRobot's `euler_integrate` time (the one place a
+    time convention is adapted: `protocol.as_noise_at_1`; every adapter so far already samples in it)."""
     family = backbone_family(policy.config)
     if family is None:
         raise TypeError(f"No PreferenceFlow backbone for a `{policy.config.type}` policy; supported: "
                         f"{', '.join(SUPPORTED_TYPES)}.")
     module_name, class_name = FAMILIES[family][1].split(":")
     module = importlib.import_module(f"{__package__}.{module_name}")
-    return getattr(module, class_name)(policy, feature_source)
+    return as_noise_at_1(getattr(module, class_name)(policy, feature_source))

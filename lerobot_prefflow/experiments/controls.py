@@ -205,4 +205,4 @@ def run_controls(bench, task: str, scorer, pairs, lam: float, report: Callable, 
     out["constant_correction"] = {"offset": offset, "scale": scale,
                                   "validation": {s: rate for rate, _, s in scores}}
     report("constant", scorer, {**base_mode, "action_offset_scale": scale}, "constant")
-    report("shuffled_context", scorer, {"guidance_weight": lam, "shuffle_context": True}, "shuffled")
+    report("shuffled_context", scorer, {"guidance.weight": lam, "shuffle_context": True}, "shuffled")

@@ -284,8 +284,7 @@ class Benchmark:
                   "--policy.device=cpu"], tmp / "tune.log")
             record = json.loads((model / "tuning.json").read_text())
             config = json.loads((model / "config.json").read_text())
-            return {"guidance_weight": config["guidance_weight"], "guidance_schedule": config["guidance_schedule"],
-                    "record": record.get("choice", record.get("chosen"))}
+            return {"guidance": config["guidance"], "record": record.get("choice", record.get("chosen"))}
 
         return self._stage(f"tune:{task}:{label}:s{seed}", self._task_dir(task) / "tuned" / f"{label}_s{seed}",
                            inputs, build)

@@ -55,7 +55,7 @@ class Preset:
     bc_steps_grid: tuple[int, ...] = ()
     bc_mix_demos: bool = False
     # Table I's other uses of the same scorer: one post-hoc gradient step on the finished chunk
-    # (`guidance_schedule=posthoc`, its own λ on validation) and reranking 5 base samples.
+    # (`guidance.schedule=posthoc`, its own λ on validation) and reranking 5 base samples.
     scorer_variants: bool = False
     # λ grids (PreferenceFlow, QGF, the post-hoc step) grow by doubling while their largest λ is the best.
     extend_lambda_grid: bool = False

@@ -27,7 +27,7 @@ def choose_lambda(bench: Benchmark, task: str, model, label: str, grid: list[flo
 
     def score(lam: float) -> None:
         res = bench.evaluate(task, model, f"{label}_val", "validation", p.val_episodes,
-                             {"guidance_weight": lam, **(extra or {})})
+                             {"guidance.weight": lam, **(extra or {})})
         scores.append((res.info["success_rate"], -lam, lam))
 
     for lam in grid:
@@ -68,13 +68,13 @@ def tune_offline(bench: Benchmark, task: str, heldout, scorer, seed: int, lam: f
                  report) -> dict:
     """λ chosen by prefflow-tune on held-out takeovers against λ chosen by validation rollouts, both deployed."""
     tuned = bench.tune(task, scorer, heldout, "full", seed)
-    offline = tuned.info["guidance_weight"]
-    if offline == lam and tuned.info["guidance_schedule"] == "constant":
+    offline, schedule = tuned.info["guidance"]["weight"], tuned.info["guidance"]["schedule"]
+    if offline == lam and schedule == "constant":
         # the same λ as the rollout pick: the same deployment (same scorer, λ, seeds), so its row is reused
         bench_rows = None
     else:
         bench_rows = report("prefflow_offline", tuned)
-    return {"offline_lambda": offline, "offline_schedule": tuned.info["guidance_schedule"], "rollout_lambda": lam,
+    return {"offline_lambda": offline, "offline_schedule": schedule, "rollout_lambda": lam,
             "validation_success_of_offline": sweep.get(offline), "validation_sweep": sweep,
             "same_as_rollout_pick": bench_rows is None, "heldout_pairs": heldout.info.get("pairs")}
 
@@ -163,17 +163,17 @@ def run_task(bench: Benchmark, task: str, until: str, measure_latency_now: bool 
                                                                       "demo_frames")}}
         report("interv_bc", bcs[lr], checkpoint="model" if lr is None else f"model_{steps}")
         lam_qgf, _ = choose_lambda(bench, task, qgf, "qgf", grid)
-        report("qgf", qgf, {"guidance_weight": lam_qgf})
+        report("qgf", qgf, {"guidance.weight": lam_qgf})
     lam, sweep = choose_lambda(bench, task, scorers["full"], "prefflow", grid)
     out["chosen_lambda"] = lam
     out["validation_sweep"] = sweep
-    report("prefflow", scorers["full"], {"guidance_weight": lam})
+    report("prefflow", scorers["full"], {"guidance.weight": lam})
     if p.tune_episodes:
         out["tuning"] = tune_offline(bench, task, heldout, scorers["full"], seed, lam, sweep, report)
     if p.cross_state_row:
         lam_cross, _ = choose_lambda(bench, task, scorers["cross_state"], "prefflow_cross", grid)
         out["cross_state_lambda"] = lam_cross
-        report("prefflow_cross", scorers["cross_state"], {"guidance_weight": lam_cross})
+        report("prefflow_cross", scorers["cross_state"], {"guidance.weight": lam_cross})
     if p.flowdagger_alphas:
         fd = bench.flowdagger(task, base, pairs, seed)
         scores = []
@@ -184,21 +184,21 @@ def run_task(bench: Benchmark, task: str, until: str, measure_latency_now: bool 
         out["flowdagger_alpha"] = {"chosen": alpha, "validation": {a: rate for rate, _, a in scores}}
         report("flowdagger", fd, {"steer_weight": alpha})
     for variant in ("no_cap", "no_zero", "pref_only") if p.ablations else ():
-        report(f"{variant}@fixed", scorers[variant], {"guidance_weight": lam}, label=f"{variant}_fixed")
+        report(f"{variant}@fixed", scorers[variant], {"guidance.weight": lam}, label=f"{variant}_fixed")
         lam_v, _ = choose_lambda(bench, task, scorers[variant], variant, [g for g in grid if g <= lam])
         out.setdefault("adjusted_lambda", {})[variant] = lam_v
         if lam_v == lam:  # the same scorer, λ and seeds as the fixed row: reuse it rather than rerun it
             m[f"{variant}@adjusted"] = m[f"{variant}@fixed"]
         else:
-            report(f"{variant}@adjusted", scorers[variant], {"guidance_weight": lam_v}, label=f"{variant}_adjusted")
+            report(f"{variant}@adjusted", scorers[variant], {"guidance.weight": lam_v}, label=f"{variant}_adjusted")
     for variant in ("temporal_sa", "random_labels", "prefix_embeddings") if p.ablations else ():
-        report(variant, scorers[variant], {"guidance_weight": lam})
+        report(variant, scorers[variant], {"guidance.weight": lam})
     if p.ablations or p.scorer_variants:
         report("rerank5", scorers["full"], {"inference_mode": "rerank", "rerank_candidates": 5})
     if p.scorer_variants:
-        lam_post, _ = choose_lambda(bench, task, scorers["full"], "posthoc", grid, {"guidance_schedule": "posthoc"})
+        lam_post, _ = choose_lambda(bench, task, scorers["full"], "posthoc", grid, {"guidance.schedule": "posthoc"})
         out.setdefault("posthoc_lambda", lam_post)
-        report("posthoc", scorers["full"], {"guidance_weight": lam_post, "guidance_schedule": "posthoc"})
+        report("posthoc", scorers["full"], {"guidance.weight": lam_post, "guidance.schedule": "posthoc"})
     if p.controls:
         run_controls(bench, task, scorers["full"], pairs, lam, report, out)
     curve = {}
@@ -208,7 +208,7 @@ def run_task(bench: Benchmark, task: str, until: str, measure_latency_now: bool 
         elif size >= p.takeover_episodes:
             curve[size] = m["prefflow"]
         else:
-            curve[size] = report(f"data{size}", subsets[size], {"guidance_weight": lam})
+            curve[size] = report(f"data{size}", subsets[size], {"guidance.weight": lam})
     out["data_curve"] = curve
     if measure_latency_now:
         out["latency"] = measure_latency(bench, task, scorers["full"], lam)
@@ -237,7 +237,7 @@ def measure_latency(bench: Benchmark, task: str, scorer, lam: float) -> dict:
     timings = {}
     for mode in ("base", "guided", "rerank"):
         adapter = LeRobotPolicyAdapter(scorer.path / "model", env_cfg,
-                                       overrides={"inference_mode": mode, "guidance_weight": lam})
+                                       overrides={"inference_mode": mode, "guidance.weight": lam})
         batch = preprocess_observation({"agent_pos": obs["agent_pos"][None],
                                         "pixels": {k: v[None] for k, v in obs["pixels"].items()}})
         batch["task"] = [task_text]
@@ -266,7 +266,7 @@ def record_videos(bench: Benchmark, task: str, base, scorer, lam: float) -> list
     out_dir = bench.workdir / "videos"
     paths = []
     for seed in episode_seeds("evaluation", p.videos):
-        for label, model, overrides in (("frozen", base, {}), ("prefflow", scorer, {"guidance_weight": lam})):
+        for label, model, overrides in (("frozen", base, {}), ("prefflow", scorer, {"guidance.weight": lam})):
             split = "" if p.deploy_split == "deploy" else f"_{p.deploy_split}"  # a video per split
             path = out_dir / f"{task}{split}_seed{seed}_{label}.mp4"
             if not path.exists():

@@ -59,6 +59,7 @@ def tuning_context(tuning: Any) -> dict | None:
     if isinstance(tuning, (str, Path)):
         tuning = json.loads(Path(tuning).read_text())
     holdout, choice, safety = tuning.get("holdout") or {}, tuning.get("choice") or {}, tuning.get("safety") or {}
+    chosen = choice.get("guidance") or {}  # GuidanceConfig fields (tuning.json format 2)
     checks = tuning.get("checks") or {}
     rows = []
     for c in tuning.get("candidates") or []:
@@ -74,16 +75,16 @@ def tuning_context(tuning: Any) -> dict | None:
     pairs = tuning.get("heldout_pair_metrics") or {}
     clip = safety.get("clip_share")
     return {
-        "choice": choice.get("label"), "guidance_weight": choice.get("guidance_weight"),
-        "guidance_schedule": choice.get("guidance_schedule"), "rule": (tuning.get("rule") or {}).get("text"),
+        "choice": choice.get("label"), "weight": chosen.get("weight"), "schedule": chosen.get("schedule"),
+        "rule": (tuning.get("rule") or {}).get("text"),
         "holdout_repo_id": holdout.get("repo_id"), "takeover_episodes": holdout.get("takeover_episodes"),
         "windows": holdout.get("windows_evaluated"), "anchors": holdout.get("anchors_evaluated"),
         "window_gap": _fmt(holdout.get("median_window_gap"), ".4g"),
         "pair_accuracy": _fmt(pairs.get("pair_accuracy")), "bt_loss": _fmt(pairs.get("bt_loss"), ".4f"),
         "n_pairs": pairs.get("n_pairs"), "rows": rows, "dims": dims,
         "clip_share": "n/a" if clip is None else f"{clip:.1%}", "capped": safety.get("capped", True),
-        "max_guidance_norm": checks.get("max_guidance_norm"),
-        "guided": bool(choice.get("guidance_weight")),
+        "max_norm": checks.get("max_norm"),
+        "guided": bool(chosen.get("weight")),
         "overlap_checked": bool((checks.get("overlap") or {}).get("checked")),
         "largest": None if not largest else (f"{largest['value']:.4g} (dim {largest['dim']}, chunk step "
                                              f"{largest['chunk_step']}, {largest['role']} of episode "

@@ -8,7 +8,7 @@
 For every (λ, schedule) it samples guided chunks at the held-out windows' first observations and at the held-out
 demo anchors, from the same noise per state as the base's own chunk (λ = 0), and measures how much of the
 human − robot gap guidance closes, how far it overshoots or drifts, how far it moves the anchors, and a safety view
-(|guided − base| per action dim, how often `max_guidance_norm` binds). It picks by the rule printed with the table
+(|guided − base| per action dim, how often `guidance.max_norm` binds). It picks by the rule printed with the table
 and, with `--write`, writes the choice into the checkpoint's config.json (lerobot-eval / lerobot-rollout then use
 it with no flag) and everything into tuning.json beside it (shown on the model card by `prefflow-push`).
 
@@ -154,13 +154,13 @@ def run(args) -> dict:
                                      "download it to a folder (`hf download ...`) and tune that, or leave out --write.")
         folders.append((path, folder, _check_scorer(folder, path, meta, root, tuning)))
 
-    from lerobot.configs.policies import PreTrainedConfig
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
+    from ..policies.prefflow.configuration_prefflow import PrefflowConfig
     from ..policies.prefflow.loading import load_scorer
 
     if not args.rank_features:  # the grid, from the config alone: a bad schedule is refused before any model loads
-        schedules = tuning.parse_schedules(args.schedules, PreTrainedConfig.from_pretrained(folders[0][1]))
+        schedules = tuning.parse_schedules(args.schedules, PrefflowConfig.from_pretrained(folders[0][1]))
         candidates = tuning.make_grid(lambdas, schedules)
 
     dataset = LeRobotDataset(holdout["repo_id"], root=root, return_uint8=True)
@@ -203,12 +203,12 @@ def run(args) -> dict:
         raise tuning.TuningError(f"The held-out windows of {root} show no human − robot gap (h = r everywhere): "
                                  "nothing to tune against.")
     chosen = rule.select(candidates, result.summaries, result.typical_gap)
-    previous = {"guidance_weight": cfg.guidance_weight, "guidance_schedule": cfg.guidance_schedule,
-                "guidance_last_steps": cfg.guidance_last_steps}
+    g = cfg.guidance
+    previous = {"guidance": {"weight": g.weight, "schedule": g.schedule, "last_steps": g.last_steps}}
     record = tuning.tuning_record(
         result, rule, chosen, scorer=str(path), holdout=holdout, previous=previous,
-        checks={"base_fingerprint": cfg.base_fingerprint, "overlap": overlap, "max_guidance_norm":
-                cfg.max_guidance_norm, "scored_offset": cfg.scored_offset, "flow_steps":
+        checks={"base_fingerprint": cfg.base_fingerprint, "overlap": overlap, "max_norm": g.max_norm,
+                "scored_offset": cfg.scored_offset, "flow_steps":
                 cfg.num_inference_steps or policy.backbone.num_inference_steps},
         lambdas=lambdas, schedules=[tuning.Candidate(1.0, s).schedule_name for s in schedules])
     pm = result.pair_metrics
@@ -239,7 +239,8 @@ def run(args) -> dict:
         print(tuning.format_safety(result.summaries[chosen]["safety"]))
     if args.write:
         tuning.write_choice(folder, choice, record)
-        print(f"\nwrote {', '.join(f'{k}={v}' for k, v in choice.config_fields().items())} into {folder / 'config.json'}"
+        print(f"\nwrote {', '.join(f'guidance.{k}={v}' for k, v in choice.config_fields().items())} into "
+              f"{folder / 'config.json'}"
               f" and the record into {folder / tuning.TUNING_FILE}; lerobot-eval --policy.path={folder} now uses it.")
     else:
         print("\n(pass --write to store the choice in the checkpoint's config.json)")

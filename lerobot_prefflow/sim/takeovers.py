@@ -28,6 +28,7 @@ from typing import Protocol
 
 import numpy as np
 
+from lerobot_prefflow.guidance_config import renamed_flags_error
 from lerobot_prefflow.sim.expert import ExpertParams, ScriptedExpert, expert_seed
 from lerobot_prefflow.sim.scene import WORKSPACE_HI, WORKSPACE_LO
 from lerobot_prefflow.sim.tasks import TaskSpec
@@ -200,8 +201,9 @@ class BiasedScriptedPolicy:
 
 
 def cli_overrides(overrides: dict) -> list[str]:
-    """`{"guidance_weight": 0.5, "max_guidance_norm": None}` → `["--guidance_weight=0.5", "--max_guidance_norm=null"]`,
-    the form LeRobot's `PreTrainedConfig.from_pretrained(..., cli_overrides=...)` parses."""
+    """`{"guidance.weight": 0.5, "guidance.max_norm": None}` → `["--guidance.weight=0.5", "--guidance.max_norm=null"]`,
+    the form LeRobot's `PreTrainedConfig.from_pretrained(..., cli_overrides=...)` parses. An old flat guidance
+    name is refused, naming its new one."""
     def text(value) -> str:
         if value is None:
             return "null"
@@ -209,7 +211,10 @@ def cli_overrides(overrides: dict) -> list[str]:
             return str(value).lower()
         return str(value)
 
-    return [f"--{name}={text(value)}" for name, value in overrides.items()]
+    args = [f"--{name}={text(value)}" for name, value in overrides.items()]
+    if (error := renamed_flags_error(args, prefix="--")) is not None:
+        raise ValueError(error)
+    return args
 
 
 class LeRobotPolicyAdapter:
@@ -218,7 +223,7 @@ class LeRobotPolicyAdapter:
     ``make_policy(cfg, env_cfg=...)`` + ``make_pre_post_processors(...)`` with the device override, the env's
     ``get_env_processors()``, ``preprocess_observation`` + ``task``, ``select_action`` under ``inference_mode``.
     ``overrides`` are policy config fields set as ``lerobot-eval --policy.<name>=<value>`` sets them (e.g.
-    ``{"guidance_weight": 0.5}``), so the config is validated with them before the policy is built. ``wrap``, when
+    ``{"guidance.weight": 0.5}``), so the config is validated with them before the policy is built. ``wrap``, when
     given, is called on the loaded policy and its result is what runs: an experiment changes a deployed policy
     there without a config field (e.g. Table IV's controls, ``lerobot_prefflow.experiments.controls``). It must keep
     ``select_action``, ``predict_action_chunk``, ``reset``, ``eval`` and ``config``.

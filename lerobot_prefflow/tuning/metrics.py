@@ -34,12 +34,12 @@ class Candidate:
         return "λ=0 (base)" if self.weight == 0 else f"λ={self.weight:g} {self.schedule_name}"
 
     def config_fields(self) -> dict:
-        """The `PrefflowConfig` fields that select this candidate."""
-        fields = {"guidance_weight": float(self.weight), "guidance_schedule": self.schedule.kind}
+        """The `GuidanceConfig` fields (`PrefflowConfig.guidance`) that select this candidate."""
+        fields = {"weight": float(self.weight), "schedule": self.schedule.kind}
         if self.schedule.kind == "last":
-            fields["guidance_last_steps"] = self.schedule.last_steps
+            fields["last_steps"] = self.schedule.last_steps
         if self.schedule.kind == "custom":
-            fields["guidance_step_weights"] = list(self.schedule.step_weights)
+            fields["step_weights"] = list(self.schedule.step_weights)
         return fields
 
 
@@ -60,11 +60,13 @@ def parse_lambdas(text: str | Sequence[float] | None) -> list[float]:
 
 
 def parse_schedules(text: str | Sequence[str] | None, config) -> list[GuidanceSchedule]:
-    """Schedule names (guidance_schedule.py): constant, ramp, last (the config's `guidance_last_steps`), last:N,
-    custom (the config's `guidance_step_weights`), posthoc. None or empty: the config's own schedule."""
+    """Schedule names (guidance_schedule.py): constant, ramp, last (the config's `guidance.last_steps`), last:N,
+    custom (the config's `guidance.step_weights`), posthoc. None or empty: the config's own schedule.
+    `config`: a `PrefflowConfig` (only its `guidance` is read)."""
     names = text if not isinstance(text, str) else [v for v in text.replace(" ", "").split(",") if v]
+    guidance = config.guidance
     if not names:
-        return [config.guidance_schedule_spec()]
+        return [guidance.schedule_spec()]
     out: list[GuidanceSchedule] = []
     for name in names:
         kind, _, arg = name.partition(":")
@@ -73,12 +75,12 @@ def parse_schedules(text: str | Sequence[str] | None, config) -> list[GuidanceSc
                               "(`last:N` guides the last N flow steps).")
         try:
             if kind == "last":
-                spec = GuidanceSchedule("last", int(arg) if arg else config.guidance_last_steps)
+                spec = GuidanceSchedule("last", int(arg) if arg else guidance.last_steps)
             elif kind == "custom":
-                if not config.guidance_step_weights:
-                    raise TuningError("`--schedules=custom` uses the checkpoint's `guidance_step_weights`, and it has "
+                if not guidance.step_weights:
+                    raise TuningError("`--schedules=custom` uses the checkpoint's `guidance.step_weights`, and it has "
                                       "none; set them in its config.json or tune another schedule.")
-                spec = GuidanceSchedule("custom", step_weights=tuple(config.guidance_step_weights))
+                spec = GuidanceSchedule("custom", step_weights=tuple(guidance.step_weights))
             else:
                 spec = GuidanceSchedule(kind)
         except ValueError as err:
@@ -183,7 +185,7 @@ class CandidateAccumulator:
         return out
 
     def safety(self, action_names: Sequence[str] | None = None, capped: bool = True) -> dict:
-        """|g − r| per action dim (p50/p90/max), the share of guided flow steps where `max_guidance_norm` bound
+        """|g − r| per action dim (p50/p90/max), the share of guided flow steps where `guidance.max_norm` bound
         (None without a cap, or without guided steps) and the largest move with the state it happened at."""
         moves = np.concatenate(self.abs_moves) if self.abs_moves else np.zeros((0, 0, 0))
         per_dim = []

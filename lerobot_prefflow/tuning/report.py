@@ -11,7 +11,7 @@ from .grid import GridResult
 from .metrics import Candidate, SelectionRule, TuningError
 
 TUNING_FILE = "tuning.json"
-TUNING_FORMAT = 1
+TUNING_FORMAT = 2  # 2: the settings of a candidate (and the choice) are its `guidance` (GuidanceConfig fields)
 
 
 def tuning_record(result: GridResult, rule: SelectionRule, chosen: int, *, scorer: str, holdout: dict,
@@ -19,7 +19,7 @@ def tuning_record(result: GridResult, rule: SelectionRule, chosen: int, *, score
     """What `tuning.json` holds: the grid, every candidate's metrics, the rule, the choice, the held-out set."""
     cands = []
     for c, s in zip(result.candidates, result.summaries, strict=True):
-        cands.append({"label": c.label, **c.config_fields(), "schedule_name": c.schedule_name, **s,
+        cands.append({"label": c.label, "guidance": c.config_fields(), "schedule_name": c.schedule_name, **s,
                       "feasible": not rule.violations(s, result.typical_gap),
                       "violations": rule.violations(s, result.typical_gap)})
     choice = result.candidates[chosen]
@@ -32,7 +32,7 @@ def tuning_record(result: GridResult, rule: SelectionRule, chosen: int, *, score
                     "median_window_gap_normalised": result.typical_gap_normalised},
         "heldout_pair_metrics": result.pair_metrics,
         "candidates": cands,
-        "choice": {"label": choice.label, **choice.config_fields(), "index": chosen,
+        "choice": {"label": choice.label, "guidance": choice.config_fields(), "index": chosen,
                    "gap_closed_mean": result.summaries[chosen]["gap_closed_mean"]},
         # the choice's safety view (every candidate's is in "candidates"); none when guidance is off
         "safety": result.summaries[chosen]["safety"] if choice.weight != 0 else None,
@@ -66,9 +66,9 @@ def format_safety(safety: dict) -> str:
         lines.append(f"{name:<16} {d['p50']:>10.4g} {d['p90']:>10.4g} {d['max']:>10.4g}")
     share = safety["clip_share"]
     if not safety.get("capped", True):
-        lines.append("max_guidance_norm: not set (nothing caps a flow step's guidance)")
+        lines.append("guidance.max_norm: not set (nothing caps a flow step's guidance)")
     else:
-        lines.append("max_guidance_norm binds on " + ("- (no guided flow steps)" if share is None else
+        lines.append("guidance.max_norm binds on " + ("- (no guided flow steps)" if share is None else
                                                        f"{share:.1%} of guided flow steps "
                                                        f"({safety['clipped_steps']}/{safety['guided_steps']})"))
     big = safety.get("largest_move")
@@ -79,22 +79,24 @@ def format_safety(safety: dict) -> str:
 
 
 def write_choice(checkpoint: Path, candidate: Candidate, record: dict) -> None:
-    """Write the chosen settings into `checkpoint/config.json` and `tuning.json` beside it, each atomically, after
-    checking that the new config still loads."""
+    """Write the chosen settings into `checkpoint/config.json`'s `guidance` and `tuning.json` beside it, each
+    atomically, after checking that the new config still loads (with its policy type's own loader, which migrates
+    an older config.json; its flat guidance fields are nested here first, so none is left stale)."""
     import tempfile
 
     from lerobot.configs.policies import PreTrainedConfig
 
     from ..atomic import write_text
+    from ..guidance_config import nest_flat_fields
 
     config_path = checkpoint / "config.json"
-    config = json.loads(config_path.read_text())
-    config.update(candidate.config_fields())
+    config, _ = nest_flat_fields(json.loads(config_path.read_text()))
+    config["guidance"] = {**(config.get("guidance") or {}), **candidate.config_fields()}
     text = json.dumps(config, indent=4)
     with tempfile.TemporaryDirectory() as tmp:
         (Path(tmp) / "config.json").write_text(text)
         try:
-            PreTrainedConfig.from_pretrained(tmp)
+            PreTrainedConfig.get_choice_class(config["type"]).from_pretrained(tmp)
         except Exception as err:  # noqa: BLE001
             raise TuningError(f"The tuned config would not load ({err}); {config_path} is unchanged.") from err
     write_text(checkpoint / TUNING_FILE, json.dumps(record, indent=1, default=str))

@@ -1,6 +1,6 @@
 """A scorer that goes wrong on deployment states: non-finite ∇F leaves those flow steps to the base's own velocity
 (never a NaN action), through `select_action` and through `predict_action_chunk` with RTC, counted and warned once
-per episode; a huge ∇F is capped by `max_guidance_norm`."""
+per episode; a huge ∇F is capped by `guidance.max_norm`."""
 
 from __future__ import annotations
 
@@ -10,6 +10,7 @@ import pytest
 import torch
 
 from lerobot.policies.rtc.configuration_rtc import RTCConfig
+from lerobot_prefflow.guidance_config import GuidanceConfig
 
 from ..conftest import make_policy
 
@@ -22,14 +23,14 @@ def poison(policy, value: float) -> None:
 
 @pytest.fixture
 def nan_policy(base_dir):
-    policy = make_policy(base_dir, guidance_weight=1.0)
+    policy = make_policy(base_dir, guidance=GuidanceConfig(weight=1.0))
     poison(policy, float("nan"))
     return policy
 
 
 def test_nan_scorer_through_select_action_gives_the_bases_actions_warned_once_per_episode(
         nan_policy, base_dir, batch, caplog):
-    unguided = make_policy(base_dir, guidance_weight=0.0)
+    unguided = make_policy(base_dir, guidance=GuidanceConfig(weight=0.0))
     steps = nan_policy.config.n_action_steps
     with caplog.at_level(logging.WARNING, logger="lerobot_prefflow.policies.prefflow.modeling_prefflow"):
         for policy in (nan_policy, unguided):
@@ -51,7 +52,7 @@ def test_nan_scorer_through_select_action_gives_the_bases_actions_warned_once_pe
 
 
 def test_nan_scorer_under_rtc_gives_the_bases_rtc_chunk(nan_policy, base_dir, batch):
-    unguided = make_policy(base_dir, guidance_weight=0.0)
+    unguided = make_policy(base_dir, guidance=GuidanceConfig(weight=0.0))
     for policy in (nan_policy, unguided):
         policy.config.rtc_config = RTCConfig(execution_horizon=10)  # as lerobot-rollout --inference.type=rtc
         policy.init_rtc_processor()
@@ -65,8 +66,8 @@ def test_nan_scorer_under_rtc_gives_the_bases_rtc_chunk(nan_policy, base_dir, ba
 
 
 def test_huge_gradient_is_capped_per_flow_step(base_dir, batch):
-    capped = make_policy(base_dir, guidance_weight=1e6, max_guidance_norm=0.5)
-    unguided = make_policy(base_dir, guidance_weight=0.0)
+    capped = make_policy(base_dir, guidance=GuidanceConfig(weight=1e6, max_norm=0.5))
+    unguided = make_policy(base_dir, guidance=GuidanceConfig(weight=0.0))
     noise = torch.randn(4, 50, 32, generator=torch.Generator().manual_seed(1))
     got = capped.predict_action_chunk(batch, noise=noise.clone())
     want = unguided.predict_action_chunk(batch, noise=noise.clone())

@@ -36,7 +36,7 @@ from lerobot.policies.common.flow_matching import euler_integrate
 from lerobot.policies.pretrained import PreTrainedPolicy, T
 from lerobot.utils.constants import ACTION
 
-from ...backbones.protocol import EncodedObservation, as_noise_at_1
+from ...backbones.protocol import EncodedObservation
 from ...backbones.registry import make_backbone
 from ...base import (
     BASE_WEIGHTS,
@@ -135,7 +135,7 @@ class FlowDAggerPolicy(PreTrainedPolicy):
                 raise BaseResolutionError(message.replace("scorer", "steering network"))
             logger.warning("%s Continuing because allow_base_mismatch=true.", message)
         object.__setattr__(self, "_frozen_base", base)  # not a submodule: no parameters, no state_dict entries
-        self.backbone = as_noise_at_1(make_backbone(base, config.feature_source))  # euler_integrate's time
+        self.backbone = make_backbone(base, config.feature_source)  # in euler_integrate's time
 
         chunk, action_dim, k = self.backbone.chunk_size, self.backbone.action_dim, config.scored_steps
         if config.scored_offset + k > chunk:

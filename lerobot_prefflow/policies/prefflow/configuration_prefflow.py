@@ -14,13 +14,14 @@ from lerobot.policies.rtc.configuration_rtc import RTCConfig
 
 from ...backbones.protocol import FEATURE_SOURCES, FeatureSource
 from ...data.schema import TRAINING_ONLY_PREFIX
-from ...guidance_schedule import SCHEDULES, GuidanceSchedule
+from ...guidance_config import FLAT_FIELDS, GuidanceConfig, nest_flat_fields
 
 logger = logging.getLogger(__name__)
 
 # Fields that existed only for the paper's experiments and moved out of the policy (docs/flags.md, "Removed
 # flags"): name → (its default, where it went). A checkpoint whose config.json holds one at its default, or a
-# training-only one at any value, loads with a warning; one that would change how the policy acts refuses.
+# training-only one at any value, loads with a warning; one that would change how the policy acts refuses. (The
+# old flat guidance fields were renamed, not removed: `guidance_config.FLAT_FIELDS`.)
 REMOVED_FIELDS: dict[str, tuple[object, str]] = {
     "label_flip_fraction": (0.0, "a pairs-dataset transform: lerobot_prefflow.experiments.label_flips."
                                  "write_label_flipped_pairs (prefflow-bench's `random_labels` scorer variant)"),
@@ -37,8 +38,14 @@ _warned_removed: set[str] = set()
 
 def migrate_removed_fields(raw: dict, where: str = "config.json") -> dict:
     """`raw` (a prefflow config as a dict) without `REMOVED_FIELDS`: each is dropped with a warning when at its
-    default or training-only; a deployment control set to act raises, naming its replacement."""
-    raw = dict(raw)
+    default or training-only; a deployment control set to act raises, naming its replacement. The old flat
+    guidance fields move into `guidance` (`guidance_config.FLAT_FIELDS`), with one warning."""
+    raw, moved = nest_flat_fields(raw)
+    if moved and "guidance" not in _warned_removed:
+        _warned_removed.add("guidance")
+        logger.warning("prefflow: reading the flat guidance fields of an older %s as `guidance.*`: %s "
+                       "(docs/flags.md). Re-save it to update: PrefflowConfig.from_pretrained(path)"
+                       ".save_pretrained(path).", where, ", ".join(f"{n} → guidance.{FLAT_FIELDS[n]}" for n in moved))
     for name, (default, replacement) in REMOVED_FIELDS.items():
         if name not in raw:
             continue
@@ -55,8 +62,6 @@ def migrate_removed_fields(raw: dict, where: str = "config.json") -> dict:
 
 InferenceMode = Literal["guided", "rerank", "base"]
 Objective = Literal["preference", "outcome"]
-GuidanceScheduleKind = Literal["constant", "ramp", "last", "custom", "posthoc"]
-GuidanceGradient = Literal["clean_estimate", "through_velocity"]
 
 
 @PreTrainedConfig.register_subclass("prefflow")
@@ -103,30 +108,12 @@ class PrefflowConfig(PreTrainedConfig):
     lambda_cross_state: float = 0.0
 
     # --- Sampling --------------------------------------------------------------------------------------------
+    # "guided" (the base's flow corrected by the scorer's gradient, per `guidance`), "rerank" (the best of
+    # `rerank_candidates` unguided base samples by the scorer) or "base" (the frozen base alone).
     inference_mode: InferenceMode = "guided"
-    guidance_weight: float = 1.0  # λ; 0 reproduces the base exactly
-    # How λ is spread over the flow steps (lerobot_prefflow/guidance_schedule.py): "constant" (the paper's, every
-    # step), "ramp" (λ·(i+1)/T, growing toward the clean end), "last" (only the last `guidance_last_steps`),
-    # "custom" (`guidance_step_weights`, one multiplier per flow step) or "posthoc" (no guidance during the flow;
-    # one step a ← a + λ∇F(a) on the finished chunk).
-    guidance_schedule: GuidanceScheduleKind = "constant"
-    guidance_last_steps: int = 1
-    guidance_step_weights: list[float] | None = None
-    # Follow ∇F/‖∇F‖ instead of ∇F, so that λ is a step length in normalised action units whatever ‖∇F‖ is.
-    normalize_guidance: bool = False
-    # "clean_estimate": ∇F at â0 with v held constant (QGF, the paper). "through_velocity": ∇ of F(â0(x_t)) w.r.t.
-    # x_t through the frozen velocity field (DPS-style; a backward pass through the action expert per step).
-    guidance_gradient: GuidanceGradient = "clean_estimate"
-    max_guidance_norm: float | None = None  # optional cap on ‖λ∇F‖ per flow step
-    # Only these action dims (indices into the base's real action vector) are guided; null: all of them. For
-    # example, leave a gripper dim to the base, or probe which dims a scorer's guidance helps.
-    guided_dims: list[int] | None = None
+    guidance: GuidanceConfig = field(default_factory=GuidanceConfig)  # --policy.guidance.<name>; guidance_config.py
     rerank_candidates: int = 5
     num_inference_steps: int | None = None  # None: the base's own
-    # torch.compile each flow step's guidance (∇F, finite check, cap, update) into one graph: 1.4-1.9x cheaper on
-    # CPU, at a one-off compile on the first chunk (20 s on 2 cores; a few s per further batch size). Needs a C++
-    # compiler.
-    compile_guidance: bool = False
     n_action_steps: int = 10  # actions executed per chunk before replanning
     # Real-time chunking, as on PI05Config: `lerobot-rollout --inference.type=rtc` sets it (its `--inference.rtc.*`)
     # and calls `init_rtc_processor()`; None in sync inference and lerobot-eval.
@@ -168,8 +155,8 @@ class PrefflowConfig(PreTrainedConfig):
             if value <= 0:
                 raise ValueError(f"prefflow: `{name}` must be > 0, got {value}.")
         non_negative = {
-            "scored_offset": self.scored_offset, "grad_cap": self.grad_cap, "lambda_cap": self.lambda_cap, "lambda_zero": self.lambda_zero,
-            "anchor_noise_std": self.anchor_noise_std, "guidance_weight": self.guidance_weight,
+            "scored_offset": self.scored_offset, "grad_cap": self.grad_cap, "lambda_cap": self.lambda_cap,
+            "lambda_zero": self.lambda_zero, "anchor_noise_std": self.anchor_noise_std,
         }
         for name, value in non_negative.items():
             if value < 0:
@@ -193,27 +180,15 @@ class PrefflowConfig(PreTrainedConfig):
         if self.feature_source not in FEATURE_SOURCES:
             raise ValueError(
                 f"prefflow: `feature_source` must be one of {FEATURE_SOURCES}, got {self.feature_source!r}.")
-        if self.guided_dims is not None and (not self.guided_dims or len(set(self.guided_dims)) != len(self.guided_dims)
-                                             or min(self.guided_dims) < 0):
-            raise ValueError(f"prefflow: `guided_dims` must list distinct action dims ≥ 0 (or be null for all), got "
-                             f"{self.guided_dims}.")
-        schedule = self.guidance_schedule_spec()  # raises on an unknown schedule or bad weights
         if self.num_inference_steps is not None:
-            schedule.check(self.num_inference_steps)
-        if self.guidance_gradient not in ("clean_estimate", "through_velocity"):
-            raise ValueError("prefflow: `guidance_gradient` must be 'clean_estimate' or 'through_velocity', got "
-                             f"{self.guidance_gradient!r}.")
-        if self.guidance_gradient == "through_velocity" and self.compile_guidance:
-            raise ValueError("prefflow: `compile_guidance` compiles the clean-estimate step only; use it with "
-                             "`guidance_gradient=clean_estimate`, or set `compile_guidance=false`.")
-        if self.max_guidance_norm is not None and self.max_guidance_norm <= 0:
-            raise ValueError(f"prefflow: `max_guidance_norm` must be > 0 or null, got {self.max_guidance_norm}.")
-        if self.num_inference_steps is not None and self.num_inference_steps <= 0:
-            raise ValueError(f"prefflow: `num_inference_steps` must be > 0 or null, got {self.num_inference_steps}.")
+            if self.num_inference_steps <= 0:
+                raise ValueError(f"prefflow: `num_inference_steps` must be > 0 or null, got "
+                                 f"{self.num_inference_steps}.")
+            self.guidance.schedule_spec().check(self.num_inference_steps)  # else the policy checks the base's
 
     @classmethod
     def from_pretrained(cls, pretrained_name_or_path, **kwargs):
-        """LeRobot's loader, with an older config.json's removed fields migrated first (`migrate_removed_fields`)."""
+        """LeRobot's loader, with an older config.json migrated first (`migrate_removed_fields`)."""
         import json
         import tempfile
         from pathlib import Path
@@ -222,7 +197,7 @@ class PrefflowConfig(PreTrainedConfig):
         if not (path / "config.json").is_file():
             return super().from_pretrained(pretrained_name_or_path, **kwargs)
         raw = json.loads((path / "config.json").read_text())
-        if not set(raw) & set(REMOVED_FIELDS):
+        if not set(raw) & (set(REMOVED_FIELDS) | set(FLAT_FIELDS)):
             return super().from_pretrained(pretrained_name_or_path, **kwargs)
         raw = migrate_removed_fields(raw, f"{path}/config.json")
         with tempfile.TemporaryDirectory() as tmp:
@@ -230,17 +205,6 @@ class PrefflowConfig(PreTrainedConfig):
             config = super().from_pretrained(tmp, **kwargs)
         config.pretrained_path = path
         return config
-
-    def guidance_schedule_spec(self) -> GuidanceSchedule:
-        """The schedule these fields describe (validated: an unknown kind names the valid ones)."""
-        if self.guidance_schedule not in SCHEDULES:
-            raise ValueError(f"prefflow: unknown `guidance_schedule` {self.guidance_schedule!r}; choose one of "
-                             f"{', '.join(SCHEDULES)}.")
-        weights = tuple(self.guidance_step_weights) if self.guidance_step_weights is not None else None
-        try:
-            return GuidanceSchedule(self.guidance_schedule, self.guidance_last_steps, weights)
-        except ValueError as err:
-            raise ValueError(f"prefflow: {err}") from err
 
     def validate_features(self) -> None:
         if not self.base_path:
@@ -287,4 +251,3 @@ class PrefflowConfig(PreTrainedConfig):
     @property
     def reward_delta_indices(self) -> None:
         return None
-

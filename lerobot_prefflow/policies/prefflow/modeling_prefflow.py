@@ -18,12 +18,10 @@ import torch
 from torch import Tensor
 
 from lerobot.policies.chunk import ChunkPolicySpec, ExecutionMode
-from lerobot.policies.common.flow_matching import euler_integrate
 from lerobot.policies.pretrained import PreTrainedPolicy, T
 from lerobot.policies.rtc.modeling_rtc import RTCProcessor
 from lerobot.utils.constants import ACTION
 
-from ...backbones.protocol import as_noise_at_1
 from ...backbones.registry import make_backbone
 from ...base import (
     BASE_WEIGHTS,
@@ -52,6 +50,7 @@ from ...guidance import (
     RTCInputs,
     executed_offset,
     rerank_chunks,
+    sample_chunk,
     sample_guided_chunk,
 )
 from ...losses import (
@@ -111,7 +110,7 @@ class PrefflowPolicy(PrefflowHubMixin, PreTrainedPolicy):
             logger.warning("%s Continuing because allow_base_mismatch=true.", message)
         base = load_frozen_base(resolved, device=config.device)
         object.__setattr__(self, "_frozen_base", base)  # not a submodule: no parameters, no state_dict entries
-        self.backbone = as_noise_at_1(make_backbone(base, config.feature_source))  # euler_integrate's time
+        self.backbone = make_backbone(base, config.feature_source)  # in euler_integrate's time
 
         # 2. Shapes agree between the config, the base and the data.
         k, action_dim = config.scored_steps, self.backbone.action_dim
@@ -134,15 +133,16 @@ class PrefflowPolicy(PrefflowHubMixin, PreTrainedPolicy):
         if dataset_meta is not None:
             check_pairs_features(dataset_meta.features, k, action_dim)
             check_pairs_offset(Path(dataset_meta.root), config.scored_offset)
-        steps = config.num_inference_steps or self.backbone.num_inference_steps
-        try:
-            config.guidance_schedule_spec().check(steps)
-        except ValueError as err:
-            raise ValueError(f"prefflow: {err} (the base samples with {self.backbone.num_inference_steps} steps)") \
-                from err
-        if config.guided_dims is not None and max(config.guided_dims) >= action_dim:
-            raise ValueError(f"prefflow: `guided_dims` {config.guided_dims} names dims the base does not have: its "
-                             f"actions have {action_dim} dims (0 … {action_dim - 1}).")
+        if config.num_inference_steps is None:  # else PrefflowConfig checked the schedule against it
+            try:
+                config.guidance.schedule_spec().check(self.backbone.num_inference_steps)
+            except ValueError as err:
+                raise ValueError(f"prefflow: {err} (the base samples with {self.backbone.num_inference_steps} "
+                                 "steps)") from err
+        dims = config.guidance.dims
+        if dims is not None and max(dims) >= action_dim:
+            raise ValueError(f"prefflow: `guidance.dims` {dims} names dims the base does not have: its actions have "
+                             f"{action_dim} dims (0 … {action_dim - 1}).")
 
         # 3. The only trainable part.
         self.scorer = PreferenceScorer(
@@ -248,7 +248,7 @@ class PrefflowPolicy(PrefflowHubMixin, PreTrainedPolicy):
         """Where the guided window starts: the first action that will be executed (see guidance.py)."""
         offset = executed_offset(inference_delay if self._rtc_enabled() else None, self.backbone.chunk_size,
                                  self.config.scored_steps)
-        scores = self.config.inference_mode == "rerank" or self.config.guidance_weight != 0.0
+        scores = self.config.inference_mode == "rerank" or self.config.guidance.weight != 0.0
         if scores and offset != self.config.scored_offset and offset not in self._offsets_warned:
             self._offsets_warned.add(offset)
             logger.warning(
@@ -408,7 +408,7 @@ class PrefflowPolicy(PrefflowHubMixin, PreTrainedPolicy):
                              execution_horizon: int | None = None, **kwargs) -> Tensor:
         """A chunk (B, H, A) in normalised action coordinates, per `inference_mode`.
 
-        `noise` (B, H, padded A) fixes the initial sample; with the same noise and `guidance_weight=0` the result is
+        `noise` (B, H, padded A) fixes the initial sample; with the same noise and `guidance.weight=0` the result is
         bit-identical to the base's `predict_action_chunk`, with or without RTC. The RTC arguments are those
         `lerobot-rollout --inference.type=rtc` passes (`inference_delay`, `prev_chunk_left_over`: the previous
         chunk's unexecuted normalised actions); they act only when `config.rtc_config` is enabled, and go to
@@ -425,11 +425,8 @@ class PrefflowPolicy(PrefflowHubMixin, PreTrainedPolicy):
         if cfg.inference_mode == "rerank":
             chunk, _ = rerank_chunks(self.backbone, encoded, self.scorer, cfg.rerank_candidates, cfg.scored_steps,
                                      noise=noise, num_steps=steps, rtc=rtc, offset=offset)
-        elif cfg.inference_mode == "base":
-            if noise is None:
-                noise = self.backbone.sample_noise(encoded.batch_size, encoded.tokens.device)
-            chunk = euler_integrate(lambda x_t, t: self.backbone.velocity(encoded, x_t, t), noise, steps,
-                                    **rtc.integrate_kwargs())
+        elif cfg.inference_mode == "base":  # the base's own sampler: no correction
+            chunk = sample_chunk(self.backbone, encoded, noise=noise, num_steps=steps, rtc=rtc)
         else:
             self.last_guidance_stats = GuidanceStats()
             chunk = sample_guided_chunk(self.backbone, encoded, self.scorer, self.guidance(), noise=noise,
@@ -448,13 +445,12 @@ class PrefflowPolicy(PrefflowHubMixin, PreTrainedPolicy):
         return chunk[:, :, : self.backbone.action_dim]
 
     def guidance(self) -> Guidance:
-        """How `predict_action_chunk` guides, from the config (`guidance_weight`, `guidance_schedule`, …)."""
-        cfg = self.config
-        return Guidance(weight=cfg.guidance_weight, scored_steps=cfg.scored_steps,
-                        schedule=cfg.guidance_schedule_spec(), max_norm=cfg.max_guidance_norm,
-                        normalize=cfg.normalize_guidance,
-                        dims=tuple(cfg.guided_dims) if cfg.guided_dims is not None else None,
-                        through_velocity=cfg.guidance_gradient == "through_velocity")
+        """How `predict_action_chunk` guides, from `config.guidance` (a `GuidanceConfig`) and K."""
+        g = self.config.guidance
+        return Guidance(weight=g.weight, scored_steps=self.config.scored_steps, schedule=g.schedule_spec(),
+                        max_norm=g.max_norm, normalize=g.normalize,
+                        dims=tuple(g.dims) if g.dims is not None else None,
+                        through_velocity=g.gradient == "through_velocity")
 
     def record_guidance_stats(self) -> list[GuidanceStats]:
         """From now on keep every guided chunk's `GuidanceStats` (‖∇F‖ per flow step, non-finite and capped steps)
@@ -463,9 +459,9 @@ class PrefflowPolicy(PrefflowHubMixin, PreTrainedPolicy):
         return self._guidance_log
 
     def _compiled_guidance(self) -> CompiledGuidance | None:
-        """The compiled guidance step when `compile_guidance` is on (built once: compiled code is cached per input
+        """The compiled guidance step when `guidance.compile` is on (built once: compiled code is cached per input
         shape)."""
-        if not self.config.compile_guidance:
+        if not self.config.guidance.compile:
             return None
         if getattr(self, "_compiled_step", None) is None:
             self._compiled_step = CompiledGuidance(self.scorer)
