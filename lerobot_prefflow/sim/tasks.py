@@ -235,7 +235,7 @@ SPLIT_SPECS: dict[str, SplitSpec] = {
 # board's corner. At ``deploy_cells`` each cell's detector is biased along its own diagonal, so the four needed
 # corrections cancel on average (a constant offset learned over all takeovers is about zero) and only a correction
 # that reads the cameras closes the gap. The magnitude is calibrated like ``deploy``'s
-# (configs/sweeps/cell_bias.json): USB only so far, the other tasks reuse deploy's multiples (README).
+# (configs/sweeps/cell_bias.json), each task's multiple on its shipped base at 10 flow steps (below).
 CELL_BIAS_XY = 0.34e-3
 CELL_BIAS_YAW = math.radians(0.51)
 
@@ -257,7 +257,11 @@ def _cells(biased: bool) -> tuple[CellSpec, ...]:
 
 SPLIT_SPECS["demo_cells"] = dataclasses.replace(SPLIT_SPECS["demo"], name="demo_cells", cells=_cells(False))
 SPLIT_SPECS["deploy_cells"] = dataclasses.replace(
-    SPLIT_SPECS["deploy"], name="deploy_cells", port_estimate_bias=(0.0, 0.0, 0.0), cells=_cells(True))
+    SPLIT_SPECS["deploy"], name="deploy_cells", port_estimate_bias=(0.0, 0.0, 0.0), cells=_cells(True),
+    # Calibrated per task on its shipped base at 10 flow steps, 40 validation seeds (configs/sweeps/cell_bias.json,
+    # docs/deploy_cells.md): deploy's multiple times 1.05 (usb), 0.85 (ethernet), 0.9 (sata), 0.9 (charger), frozen
+    # success usb 25/40, ethernet 29/40, sata 24/40, charger 26/40.
+    task_bias_scale=(("usb", 1.05), ("ethernet", 1.19), ("sata", 0.675), ("charger", 1.305)))
 
 
 def get_task(name: str) -> TaskSpec:
