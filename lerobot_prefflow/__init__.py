@@ -9,6 +9,7 @@ Importing this package registers with LeRobot:
 - policy `pi0_small` (LeRobot's pi0 with pi05_small's towers, for the pi0 backbone's tests),
 - policy `smolvla_small` (LeRobot's SmolVLA on a small VLM built in code, no Hub download),
 - env `prefflow_insertion` (the simulated precision-insertion tasks; running it needs the `[sim]` extra),
+- env `prefflow_metaworld` (LeRobot's Meta-World env at a small image size; needs the `[metaworld]` extra),
 - robot `prefflow_sim` (that env as a LeRobot robot) and teleoperator `prefflow_scripted` (the scripted human),
   for lerobot-record / lerobot-rollout in simulation.
 
@@ -27,6 +28,7 @@ from .policies.flowdagger import FlowDAggerConfig
 from .sim import config_robot as _sim_robot  # noqa: F401  (registers --robot.type=prefflow_sim)
 from .sim import config_teleop as _sim_teleop  # noqa: F401  (registers --teleop.type=prefflow_scripted)
 from .sim import configuration as _sim_configuration  # noqa: F401  (registers the env type; no MuJoCo import)
+from .metaworld import configuration as _metaworld_configuration  # noqa: F401  (registers prefflow_metaworld)
 
 __all__ = ["FlowDAggerConfig", "PI0SmallConfig", "PI05SmallConfig", "PrefflowConfig", "SmolVLASmallConfig",
            "load_scorer"]

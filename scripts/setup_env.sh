@@ -6,6 +6,8 @@
 # LeRobot's torch comes from PyPI as a CUDA build; it runs on the CPU).
 #   PREFFLOW_VENV_ROOT   where cached venvs live (default: ~/.cache/lerobot-prefflow)
 #   PREFFLOW_PYTHON      a Python >= 3.12 to use instead of searching for one
+#   PREFFLOW_EXTRAS      the extras to install, comma-separated (default: sim,bench,test); e.g.
+#                        PREFFLOW_EXTRAS=sim,bench,test,metaworld builds a separate venv with Meta-World
 set -euo pipefail
 here="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 
@@ -47,16 +49,40 @@ system_packages() {
 
 py="$(find_python)"
 pyver="$("$py" -c 'import sys; print("%d.%d" % sys.version_info[:2])')"
-# Key on the dependency spec only, so editing other parts of pyproject.toml does not rebuild the venv.
-key="$("$py" - "$here/pyproject.toml" <<'PY'
+default_extras="sim,bench,test"
+extras="${PREFFLOW_EXTRAS:-$default_extras}"
+# Key on the dependency spec only, so editing other parts of pyproject.toml does not rebuild the venv; and only on
+# the extras this venv installs (with the extras they name), so adding another extra does not rebuild it.
+key="$("$py" - "$here/pyproject.toml" "$extras" <<'PY'
 import hashlib, json, sys, tomllib
 project = tomllib.load(open(sys.argv[1], "rb"))["project"]
-spec = [project.get("dependencies", []), project.get("optional-dependencies", {}), sys.version_info[:2]]
+optional = project.get("optional-dependencies", {})
+chosen = [e.strip() for e in sys.argv[2].split(",") if e.strip()]
+unknown = [e for e in chosen if e not in optional]
+if unknown:
+    sys.exit(f"error: PREFFLOW_EXTRAS names {', '.join(unknown)}, not extras of this project; "
+             f"use some of {', '.join(optional)}")
+self_ref = project["name"] + "["
+reached, todo = set(), list(chosen)
+while todo:  # follow self-references such as "lerobot_policy_prefflow[sim,bench]"
+    extra = todo.pop()
+    if extra in reached:
+        continue
+    reached.add(extra)
+    for req in optional[extra]:
+        if req.startswith(self_ref):
+            todo += [e.strip() for e in req[len(self_ref):req.index("]")].split(",")]
+# With the default extras this is the whole table as it was before `metaworld` was added: the same key as then.
+spec = [project.get("dependencies", []), {e: optional[e] for e in reached}, sys.version_info[:2]]
 print(hashlib.sha256(json.dumps(spec, sort_keys=True).encode()).hexdigest()[:12])
 PY
 )"
 root="${PREFFLOW_VENV_ROOT:-$HOME/.cache/lerobot-prefflow}"
-venv="$root/venv-py$pyver-$key"
+if [ "$extras" = "$default_extras" ]; then
+    venv="$root/venv-py$pyver-$key"
+else  # the extras in the name, so `ls` tells the venvs apart
+    venv="$root/venv-py$pyver-${extras//,/-}-$key"
+fi
 
 system_packages
 mkdir -p "$root"
@@ -79,7 +105,7 @@ if [ ! -f "$venv/.complete" ]; then
     "$py" -m venv "$venv"
     # The machine-wide pip constraint (if any) caps torch for other Pythons; LeRobot pins its own range.
     quiet_pip install -q --upgrade pip
-    quiet_pip install -q -e "$here[sim,bench,test]"
+    quiet_pip install -q -e "$here[$extras]"
     touch "$venv/.complete"
 else
     # Re-link this checkout (a fresh clone lives in another folder) without touching dependencies.

@@ -98,7 +98,7 @@ LAYERS = [
     {"base", "guidance"},
     {"data", "hub", "tuning"},
     {"policies"},
-    {"sim"},
+    {"sim", "metaworld"},
     {"experiments"},
     {"scripts"},
 ]

@@ -1,0 +1,97 @@
+"""(Not `metaworld.py`: run as a file, that name would shadow the `metaworld` package.)
+
+Meta-World through `--env.type=prefflow_metaworld`: rendered env steps per second at several image sizes and
+render settings (all envs built first, then timed in interleaved rounds, best round kept), and the scripted
+expert's success per task. Needs the `[metaworld]` extra (docs/metaworld.md).
+
+    python benchmarks/metaworld_bench.py speed --task assembly-v3
+    python benchmarks/metaworld_bench.py expert --tasks assembly-v3 peg-insert-side-v3 --episodes 10 --out expert.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+if __package__ in (None, ""):  # run as a file: the repository root on the path, for `benchmarks.common`
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from benchmarks.common import print_and_save, print_table  # noqa: E402
+
+# (image size, shadow map, multisamples): LeRobot's render (480, Meta-World's 4096 and 4), the size alone, ours.
+SPEED_SETTINGS = [(480, 4096, 4), (64, 4096, 4), (480, 512, 0), (64, 512, 0), (96, 512, 0)]
+
+
+def speed(task: str, steps: int, rounds: int) -> dict:
+    import numpy as np
+
+    from lerobot_prefflow.metaworld.env import make_env
+
+    envs = {}
+    for size, shadow, samples in SPEED_SETTINGS:
+        env = make_env(task, image_size=size, shadow_size=shadow, offscreen_samples=samples)
+        env.reset(seed=0)
+        envs[(size, shadow, samples)] = env
+    best = dict.fromkeys(envs, 0.0)
+    hold = np.zeros(4, np.float32)
+    for _ in range(rounds):
+        for key, env in envs.items():
+            start = time.perf_counter()
+            for _ in range(steps):
+                env.step(hold)
+            best[key] = max(best[key], steps / (time.perf_counter() - start))
+    for env in envs.values():
+        env.close()
+    rows = [[size, shadow, samples, rate] for (size, shadow, samples), rate in best.items()]
+    print_table(f"{task}: rendered env steps/s (best of {rounds} rounds of {steps})",
+                ["image px", "shadow map", "multisamples", "steps/s"], rows)
+    return {"task": task, "steps_per_round": steps, "rounds": rounds,
+            "rows": [dict(zip(["image_size", "shadow_size", "offscreen_samples", "steps_per_s"], r)) for r in rows]}
+
+
+def expert(tasks: list[str], episodes: int, seed: int, image_size: int) -> dict:
+    from lerobot_prefflow.metaworld.env import make_env
+    from lerobot_prefflow.metaworld.expert import run_episode
+
+    results = {}
+    for task in tasks:
+        env = make_env(task, image_size=image_size)
+        start = time.perf_counter()
+        runs = [run_episode(env, seed=seed + i) for i in range(episodes)]
+        seconds = time.perf_counter() - start
+        env.close()
+        results[task] = {"successes": sum(r.success for r in runs), "episodes": episodes,
+                         "steps": [r.steps for r in runs], "seconds": round(seconds, 1)}
+    print_table(f"Scripted expert, seeds {seed}..{seed + episodes - 1}, {image_size} px",
+                ["task", "successes", "mean steps", "s"],
+                [[t, f"{r['successes']}/{r['episodes']}", sum(r["steps"]) / episodes, r["seconds"]]
+                 for t, r in results.items()])
+    return {"seed": seed, "image_size": image_size, "tasks": results}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = parser.add_subparsers(dest="what", required=True)
+    p_speed = sub.add_parser("speed", help="rendered env steps/s per image size and render setting")
+    p_speed.add_argument("--task", default="assembly-v3")
+    p_speed.add_argument("--steps", type=int, default=20, help="steps per timed round")
+    p_speed.add_argument("--rounds", type=int, default=3)
+    p_expert = sub.add_parser("expert", help="the scripted expert's success per task")
+    p_expert.add_argument("--tasks", nargs="+", default=["assembly-v3"])
+    p_expert.add_argument("--episodes", type=int, default=10)
+    p_expert.add_argument("--seed", type=int, default=0)
+    p_expert.add_argument("--image-size", type=int, default=64)
+    for p in (p_speed, p_expert):
+        p.add_argument("--out", help="also write the result as JSON here")
+    args = parser.parse_args()
+    if args.what == "speed":
+        res = speed(args.task, args.steps, args.rounds)
+    else:
+        res = expert(args.tasks, args.episodes, args.seed, args.image_size)
+    print_and_save(res, args.out)
+
+
+if __name__ == "__main__":
+    main()
