@@ -17,10 +17,10 @@ from pathlib import Path
 
 from .console import Console, output_to
 from .parallel import build_tasks_in_parallel, exit_on_signal
-from .pipeline import Benchmark
 from .presets import Preset
 from .protocol import run_task
 from .report import machine_description, write_report
+from .simulators import benchmark_class
 from .stages import STAGE_FILE
 
 STAGES = ("demos", "base", "takeovers", "pairs", "scorers", "baselines", "evaluations", "report")
@@ -111,7 +111,7 @@ def run_benchmark(preset: Preset, workdir: Path, docs: Path, *, stage: str = "re
             built_by_workers = build_tasks_in_parallel(preset, workdir, force, until, jobs, quiet=console is not None)
             force = ()  # the workers rebuilt the forced stages; below every stage is read from its cache
         # After workers (who reported their stages), every stage is read from the cache silently.
-        bench = Benchmark(preset, workdir, force=force, console=None if jobs > 1 else console)
+        bench = benchmark_class(preset)(preset, workdir, force=force, console=None if jobs > 1 else console)
         per_task = {}
         with logged():
             for task in preset.tasks:

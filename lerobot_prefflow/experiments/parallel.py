@@ -9,9 +9,9 @@ import signal
 from pathlib import Path
 
 from .console import Console, output_to
-from .pipeline import Benchmark
 from .presets import Preset
 from .protocol import run_task
+from .simulators import benchmark_class
 
 logger = logging.getLogger("prefflow-bench")
 
@@ -66,7 +66,8 @@ def build_task_in_worker(preset: Preset, workdir: Path, force: tuple[str, ...], 
     console = Console(in_place=False) if quiet else None  # workers' lines interleave: no in-place updates
     try:
         with output_to(Path(workdir) / task / "worker.log") if quiet else contextlib.nullcontext():
-            bench = Benchmark(preset, workdir, force=force, before_stage=share_the_cores, console=console)
+            bench = benchmark_class(preset)(preset, workdir, force=force, before_stage=share_the_cores,
+                                            console=console)
             run_task(bench, task, until, measure_latency_now=False)  # latency later, with the cores free
         if console is not None:
             console.finish()

@@ -107,6 +107,8 @@ def lerobot_train(out: Path, dataset_root: Path, steps: int, batch: int, policy_
 class Benchmark:
     """Runs one preset in `workdir`; every stage can also be run alone through `run_stages`."""
 
+    base_config = BASE_CONFIG  # the base's lerobot-train config (another simulator's subclass has its own)
+
     def __init__(self, preset: Preset, workdir: Path, force: tuple[str, ...] = (),
                  before_stage: Callable[[], object] | None = None, console: Console | None = None):
         self.preset = preset
@@ -163,12 +165,12 @@ class Benchmark:
             return self._stage(f"base:{task}", self._task_dir(task) / "base", shipped_base_inputs(task),
                                lambda tmp: install_shipped_base(task, tmp / "model"))
         inputs = {"demos": demos.key, "steps": p.base_steps, "batch": p.base_batch, "seed": p.training_seeds[0],
-                  "config": _file_hash(BASE_CONFIG)}
+                  "config": _file_hash(self.base_config)}
 
         def build(tmp: Path) -> dict:
             # The cosine schedule decays over the run's own length, whatever the preset's step count.
             ckpt = lerobot_train(tmp, demos.path / "dataset", p.base_steps, p.base_batch,
-                                 [f"--config_path={BASE_CONFIG}", f"--policy.scheduler_decay_steps={p.base_steps}"],
+                                 [f"--config_path={self.base_config}", f"--policy.scheduler_decay_steps={p.base_steps}"],
                                  p.training_seeds[0], "train_base")
             (tmp / "model").symlink_to(ckpt.relative_to(tmp))
             return {"checkpoint": str(ckpt.relative_to(tmp))}

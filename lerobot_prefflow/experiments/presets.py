@@ -73,6 +73,14 @@ class Preset:
     eval_seeds: str = "evaluation"
     # Minutes a run from nothing took on 2 CPU cores (the console's ETA); None: unknown.
     expected_minutes: float | None = None
+    # The simulator the tasks run in: `insertion` (this project's, lerobot_prefflow/sim) or `metaworld` (LeRobot's
+    # Meta-World env at a small image size, `--env.type=prefflow_metaworld`; the `[metaworld]` extra).
+    env: str = "insertion"
+    # Meta-World's takeovers (metaworld/takeover.py, DisagreementTakeover): the L2 gap between the base's and the
+    # scripted expert's 4-D actions that hands the robot to the expert, and for how many steps it then holds
+    # (None: to the episode's end, as FlowDAgger's handler).
+    takeover_threshold: float = 0.5
+    takeover_hold_steps: int | None = None
     extra: dict = field(default_factory=dict)
 
     def to_dict(self) -> dict:
@@ -149,3 +157,16 @@ PRESETS["table1"] = Preset(**{**PRESETS["paper"].to_dict(), "name": "table1", "d
                               "feature_sources": ("prefix_hidden_states", "prefix_embeddings", "prefix_both"),
                               "flowdagger_alphas": (0.25, 0.5, 0.75, 1.0), "cross_state_row": True,
                               "expected_minutes": None})
+
+# Meta-World through LeRobot's own env (issue 34), any v3 task by name (`--tasks=assembly-v3`): a base trained on a
+# few dozen scripted-expert demos, FlowDAgger's disagreement takeovers, and every deployment through `lerobot-eval
+# --env.type=prefflow_metaworld` (experiments/metaworld_pipeline.py). Table I's frozen base, PreferenceFlow and
+# FlowDAgger with λ and α chosen on validation seeds; no latency stage and no videos of its own (lerobot-eval keeps
+# each evaluation's first videos in its stage folder). The demos' count and the base's steps are the numbers to
+# change, on validation seeds, when the base succeeds too often or too rarely.
+PRESETS["metaworld"] = Preset(
+    name="metaworld", tasks=("assembly-v3",), demos=30, base_steps=1500, base_batch=32, takeover_episodes=50,
+    failed_rollouts=0, scorer_steps=600, scorer_batch=32, bc_steps=0, val_episodes=10, eval_episodes=50,
+    guidance_grid=(0.25, 0.5, 1.0, 2.0, 4.0), data_sizes=(0, 50), latency_repeats=0, videos=0, ablations=False,
+    baselines=False, flowdagger_alphas=(0.25, 0.5, 0.75, 1.0), env="metaworld",
+)

@@ -210,7 +210,7 @@ def run_task(bench: Benchmark, task: str, until: str, measure_latency_now: bool 
         else:
             curve[size] = report(f"data{size}", subsets[size], {"guidance.weight": lam})
     out["data_curve"] = curve
-    if measure_latency_now:
+    if measure_latency_now and p.latency_repeats:  # 0: a preset without a latency measurement
         out["latency"] = measure_latency(bench, task, scorers["full"], lam)
     out["videos"] = record_videos(bench, task, base, scorers["full"], lam)
     return out

@@ -94,7 +94,8 @@ def write_report(results: dict, out_md: Path, out_json: Path, figures_dir: Path,
            "", "| takeover episodes | " + " | ".join(map(str, results["data_curve"]["sizes"])) + " |",
            "|---|" + "---|" * len(results["data_curve"]["sizes"]),
            "| mean success % | " + " | ".join(_fmt(x) for x in results["data_curve"]["mean_success"]) + " |", ""]
-    md += ["## Chunk latency (same run, same machine)", "", "| mode | median ms | p10–p90 ms |", "|---|---|---|"]
+    if results.get("latency"):  # a preset may measure none (latency_repeats=0)
+        md += ["## Chunk latency (same run, same machine)", "", "| mode | median ms | p10–p90 ms |", "|---|---|---|"]
     for mode, lat in results.get("latency", {}).items():
         if isinstance(lat, dict):
             md.append(f"| {mode} | {lat['median_ms']:.1f} | {lat['p10_ms']:.1f}–{lat['p90_ms']:.1f} |")

@@ -6,6 +6,7 @@
     prefflow-bench --preset=paper --tasks=usb --stage=base   # one stage alone (its inputs are built if missing)
     prefflow-bench --preset=paper --jobs=1        # one task after the other (default: tasks in parallel, a
                                                   # process each with an equal share of the cores)
+    prefflow-bench --preset=metaworld --tasks=assembly-v3   # Meta-World, any v3 task (the [metaworld] extra)
 
 Every stage caches its output under `--workdir` and is skipped when its inputs are unchanged; rerunning after an
 interruption resumes where it stopped.
@@ -24,6 +25,7 @@ from ..experiments.bench import STAGES, run_benchmark, summary_lines
 from ..experiments.console import Console
 from ..experiments.parallel import usable_cores
 from ..experiments.presets import PRESETS, Preset, with_overrides
+from ..experiments.simulators import checked_tasks
 from ..sim.tasks import TASKS
 
 
@@ -34,7 +36,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--workdir", type=Path, default=None,
                         help="where every stage caches its output (default: outputs/bench/<preset>)")
     parser.add_argument("--tasks", default=None,
-                        help=f"comma-separated tasks instead of the preset's (any of {', '.join(TASKS)})")
+                        help=f"comma-separated tasks instead of the preset's (any of {', '.join(TASKS)}; with "
+                             "--preset=metaworld, Meta-World v3 tasks such as assembly-v3)")
     parser.add_argument("--seed", type=int, default=None,
                         help="training seed of the base, scorers and baselines instead of the preset's "
                              "(default workdir: outputs/bench/<preset>_seed<N>, so seeds never share stage folders)")
@@ -59,15 +62,13 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s", force=True)
 
     preset = PRESETS[args.preset]
-    if args.tasks:
-        unknown = set(args.tasks.split(",")) - set(TASKS)
-        if unknown:
-            parser.error(f"--tasks {sorted(unknown)}: unknown task; choose from {', '.join(TASKS)}")
-        preset = Preset(**{**preset.to_dict(), "tasks": tuple(args.tasks.split(","))})
     try:
         preset = with_overrides(preset, args.set)
-    except ValueError as err:
+        # Checked before any work: the task names, and for Meta-World the extra and its MuJoCo pin.
+        tasks = checked_tasks(preset, args.tasks.split(",") if args.tasks else preset.tasks)
+    except (ValueError, ImportError, RuntimeError) as err:
         parser.error(str(err))
+    preset = Preset(**{**preset.to_dict(), "tasks": tasks})
     run_name = preset.name
     if args.seed is not None:
         if args.seed < 0:

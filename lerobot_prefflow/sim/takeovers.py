@@ -274,9 +274,11 @@ class LeRobotPolicyAdapter:
         from lerobot.envs import preprocess_observation
 
         batch = {"agent_pos": np.stack([np.asarray(o["agent_pos"]) for o in observations])}
-        if "pixels" in observations[0]:
-            batch["pixels"] = {k: np.stack([np.asarray(o["pixels"][k]) for o in observations])
-                               for k in observations[0]["pixels"]}
+        pixels = observations[0].get("pixels")
+        if isinstance(pixels, dict):
+            batch["pixels"] = {k: np.stack([np.asarray(o["pixels"][k]) for o in observations]) for k in pixels}
+        elif pixels is not None:  # one camera as one array (Meta-World): LeRobot names it `observation.image`
+            batch["pixels"] = np.stack([np.asarray(o["pixels"]) for o in observations])
         observation = preprocess_observation(batch)
         observation["task"] = [task] * len(observations)
         return self.preprocessor(self.env_preprocessor(observation))
