@@ -32,6 +32,7 @@ from benchmarks.common import (  # noqa: E402
     open_sim_policy,
     policy_observation,
 )
+from lerobot_prefflow.policies.prefflow.configuration_prefflow import PrefflowConfig  # noqa: E402
 
 
 def collect(env, adapter, seeds, max_height: float) -> list[dict]:
@@ -129,7 +130,7 @@ def main() -> None:
 
     torch.set_num_threads(1)
     env, adapter = open_sim_policy(args, inference_mode="base")
-    if adapter.policy.name != "prefflow":
+    if not isinstance(adapter.policy.config, PrefflowConfig):
         parser.error("--policy.path must be a prefflow scorer checkpoint (its base rolls out, its scorer is read)")
     cells = env.unwrapped.split_spec.cell_names
     if not cells:

@@ -60,6 +60,7 @@ if __package__ in (None, ""):  # run as a file: the repository root on the path,
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from benchmarks import common  # noqa: E402
+from lerobot_prefflow.policies.prefflow.configuration_prefflow import PrefflowConfig  # noqa: E402
 
 GRID_DEFAULTS = {
     "description": "", "policies": {"policy": None}, "workdir": None, "task": "usb", "split": "deploy",
@@ -369,7 +370,7 @@ def run_cells(grid: dict, cells: list[dict], paths: dict[str, Path], out: Path) 
                                                env_config_for(task, cell["split"], grid["image_size"],
                                                               grid["episode_length"]), overrides=config_overrides,
                                                wrap=wrap)
-                guided = adapter.policy.record_guidance_stats() if adapter.policy.name == "prefflow" else []
+                guided = adapter.policy.record_guidance_stats() if isinstance(adapter.policy.config, PrefflowConfig) else []
                 start = time.time()
                 result = evaluate_batched(adapter, task, seeds, envs[key])
                 result["wall_s"] = round(time.time() - start, 1)

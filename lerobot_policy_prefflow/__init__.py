@@ -9,9 +9,11 @@ import sys
 
 import lerobot_prefflow  # noqa: F401
 from lerobot_prefflow.guidance_config import renamed_flags_error
+from lerobot_prefflow.policies.prefflow.configuration_prefflow import removed_flags_error
 
 # Every lerobot-* command imports this module before draccus parses its command line, and draccus would reject an
-# old flat guidance flag (`--policy.guidance_weight`) only as "unrecognized": name the new flag instead.
-# SystemExit, not an Exception: the plugin discovery logs and skips a plugin whose import raises an Exception.
-if (_error := renamed_flags_error(sys.argv[1:])) is not None:
+# old flat guidance flag (`--policy.guidance_weight`) or a removed one (`--policy.objective=outcome`) only as
+# "unrecognized": name the new way instead. SystemExit, not an Exception: the plugin discovery logs and skips a
+# plugin whose import raises an Exception.
+if (_error := renamed_flags_error(sys.argv[1:]) or removed_flags_error(sys.argv[1:])) is not None:
     raise SystemExit(f"error: {_error}")

@@ -26,6 +26,7 @@ from torch import Tensor
 
 from lerobot_prefflow.backbones.protocol import EncodedObservation
 from lerobot_prefflow.data.schema import HUMAN_CHUNK, ROBOT_CHUNK, ROLE, ROLE_PAIR
+from lerobot_prefflow.policies.prefflow.configuration_prefflow import PrefflowConfig
 
 CONTROL_KEYS = ("action_offset", "action_offset_scale", "shuffle_context")
 
@@ -158,7 +159,7 @@ class ConstantCorrection:
 def shuffled_context(policy):
     """`policy` (prefflow, guided) with its scorer reading another episode's features (`ContextShuffle`), through
     the policy's public `scorer_view` hook; returns the same policy."""
-    if getattr(policy, "name", None) != "prefflow" or policy.config.inference_mode != "guided":
+    if not isinstance(policy.config, PrefflowConfig) or policy.config.inference_mode != "guided":
         raise ValueError("prefflow: the shuffled-context control shuffles what guidance reads; it needs a prefflow "
                          f"policy with `inference_mode=guided`, got {getattr(policy.config, 'inference_mode', None)!r}.")
     policy.scorer_view = ContextShuffle()

@@ -24,6 +24,7 @@ from dataclasses import asdict
 from pathlib import Path
 
 from lerobot_prefflow.package_data import config_file
+from lerobot_prefflow.policies.prefflow.configuration_prefflow import PrefflowConfig
 from lerobot_prefflow.sim import SIM_VERSION
 
 from .console import Console, output_to
@@ -35,6 +36,7 @@ from .stage_files import (  # noqa: F401  (re-exported: the benchmark's scripts 
     episodes_for_data_size,
     mean_grad_norm_per_flow_step,
     pair_episode_table,
+    qgf_config,
     write_deployed_checkpoint,
 )
 from .stages import StageResult, run_stage
@@ -417,8 +419,9 @@ class Benchmark:
             sources = [(demos.path / "dataset", 1.0, None)]
             sources += [(wave.path / "dataset", 0.0, failed) for wave, failed in kept if failed]
             info = outcome_dataset(sources, tmp / "dataset", scored_steps=10)
-            args = [f"--config_path={SCORER_CONFIG}", f"--policy.base_path={(base.path / 'model').resolve()}",
-                    f"--policy.feature_cache_dir={self.workdir.resolve() / 'feature_cache'}", "--policy.objective=outcome"]
+            args = [f"--config_path={qgf_config(SCORER_CONFIG, tmp / 'qgf_config.json')}",
+                    f"--policy.base_path={(base.path / 'model').resolve()}",
+                    f"--policy.feature_cache_dir={self.workdir.resolve() / 'feature_cache'}"]
             ckpt = lerobot_train(tmp, tmp / "dataset", p.scorer_steps, p.scorer_batch, args, seed, "train_qgf",
                                  threads=SCORER_THREADS)
             (tmp / "model").symlink_to(ckpt.relative_to(tmp))
@@ -459,7 +462,7 @@ class Benchmark:
                 adapter = LeRobotPolicyAdapter(model.path / checkpoint, env_config_for(task, p.deploy_split,
                                                                                      p.image_size, p.episode_length),
                                                overrides=config_overrides, wrap=wrap)
-                guided = adapter.policy.record_guidance_stats() if adapter.policy.name == "prefflow" else []
+                guided = adapter.policy.record_guidance_stats() if isinstance(adapter.policy.config, PrefflowConfig) else []
                 start = time.time()
                 result = evaluate_batched(adapter, task, episode_seeds(purpose, n_episodes), envs)
                 result["wall_s"] = round(time.time() - start, 1)

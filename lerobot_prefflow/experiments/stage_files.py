@@ -106,3 +106,12 @@ def _last_metrics(log: Path) -> dict:
             except ValueError:
                 continue
     return metrics
+
+
+def qgf_config(scorer_config: Path, path: Path) -> Path:
+    """The scorer's training config as a `qgf` one, written to `path`: the QGF critic trains with the scorer's
+    own settings (network, steps, batch, learning rate); only its objective differs (policies/qgf)."""
+    config = json.loads(Path(scorer_config).read_text())
+    config["policy"]["type"] = "qgf"
+    path.write_text(json.dumps(config, indent=2))
+    return path

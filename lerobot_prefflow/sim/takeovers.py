@@ -29,6 +29,7 @@ from typing import Protocol
 import numpy as np
 
 from lerobot_prefflow.guidance_config import renamed_flags_error
+from lerobot_prefflow.policies.prefflow.configuration_prefflow import PrefflowConfig
 from lerobot_prefflow.sim.expert import ExpertParams, ScriptedExpert, expert_seed
 from lerobot_prefflow.sim.scene import WORKSPACE_HI, WORKSPACE_LO
 from lerobot_prefflow.sim.tasks import TaskSpec
@@ -299,7 +300,7 @@ class LeRobotPolicyAdapter:
     def noise_shape(self) -> tuple[int, ...]:
         """Shape of one episode's initial flow noise per chunk, as the policy itself would draw it."""
         cfg = self.policy.config
-        if getattr(self.policy, "name", None) == "prefflow":
+        if isinstance(cfg, PrefflowConfig):  # prefflow and the baselines built on it (qgf)
             backbone = self.policy.backbone
             candidates = cfg.rerank_candidates if cfg.inference_mode == "rerank" else 1
             return (candidates, backbone.chunk_size, backbone.padded_action_dim)

@@ -4,8 +4,13 @@ Defaults follow the paper where it states them (K = 10 scored steps, 10 executed
 with the base's step count); the rest are starting points to tune on validation episodes.
 """
 
+import contextlib
+import json
 import logging
+import tempfile
+from collections.abc import Iterable
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Literal
 
 from lerobot.configs import NormalizationMode, PreTrainedConfig
@@ -31,8 +36,12 @@ REMOVED_FIELDS: dict[str, tuple[object, str]] = {
     "action_offset_scale": (1.0, "the `scale` of lerobot_prefflow.experiments.controls.ConstantCorrection"),
     "shuffle_context": (False, "a policy wrapper: lerobot_prefflow.experiments.controls.shuffled_context(policy), "
                                "e.g. LeRobotPolicyAdapter(..., wrap=shuffled_context)"),
+    "objective": ("preference", "the `qgf` policy type for the QGF baseline's outcome critic: lerobot-train "
+                                "--policy.type=qgf (lerobot_prefflow.policies.qgf)"),
 }
-TRAINING_ONLY_REMOVED = ("label_flip_fraction", "label_flip_seed")  # the weights hold their effect already
+# The weights hold their effect already; deployment never read them.
+TRAINING_ONLY_REMOVED = ("label_flip_fraction", "label_flip_seed", "objective")
+PREFFLOW_FAMILY = ("prefflow", "qgf")  # policy types whose config is a PrefflowConfig
 _warned_removed: set[str] = set()
 
 
@@ -60,8 +69,25 @@ def migrate_removed_fields(raw: dict, where: str = "config.json") -> dict:
     return raw
 
 
+def removed_flags_error(args: Iterable[str], prefix: str = "--policy.") -> str | None:
+    """The error for `REMOVED_FIELDS` given as flags to a prefflow-family policy (`--policy.type=prefflow|qgf`,
+    or `--policy.path` to such a checkpoint), naming each one's replacement; None when there are none. Other
+    policies are left alone: a name such as `objective` is a field of LeRobot's own multi_task_dit."""
+    args = list(args)
+    values = {a[len(prefix):].partition("=")[0]: a.partition("=")[2] for a in args if a.startswith(prefix)}
+    policy_type = values.get("type")
+    if policy_type is None and values.get("path"):
+        config_json = Path(values["path"]) / "config.json"
+        with contextlib.suppress(OSError, ValueError):
+            policy_type = json.loads(config_json.read_text()).get("type") if config_json.is_file() else None
+    if policy_type not in PREFFLOW_FAMILY:
+        return None
+    found = [f"`{prefix}{name}` is now {REMOVED_FIELDS[name][1]}" for name in values if name in REMOVED_FIELDS]
+    return f"prefflow: these flags were removed from the policy: {'; '.join(found)} (docs/flags.md)." \
+        if found else None
+
+
 InferenceMode = Literal["guided", "rerank", "base"]
-Objective = Literal["preference", "outcome"]
 
 
 @PreTrainedConfig.register_subclass("prefflow")
@@ -93,9 +119,6 @@ class PrefflowConfig(PreTrainedConfig):
     temporal_self_attention: bool = False
 
     # --- Objective (all in the base's normalised action coordinates) -----------------------------------------
-    # "preference": PreferenceFlow. "outcome": the QGF baseline's critic, the same network fitted by binary
-    # cross-entropy to trajectory outcomes (rows with role 3), then used with the same guided update.
-    objective: Objective = "preference"
     temperature: float = 1.0  # τ of the Bradley-Terry likelihood
     grad_cap: float = 1.0  # g_max
     lambda_cap: float = 1.0
@@ -175,8 +198,6 @@ class PrefflowConfig(PreTrainedConfig):
                 f"prefflow: `feature_cache_dtype` must be float16 or float32, got {self.feature_cache_dtype!r}.")
         if self.lambda_cross_state < 0:
             raise ValueError(f"prefflow: `lambda_cross_state` must be >= 0, got {self.lambda_cross_state}.")
-        if self.objective not in ("preference", "outcome"):
-            raise ValueError(f"prefflow: `objective` must be 'preference' or 'outcome', got {self.objective!r}.")
         if self.feature_source not in FEATURE_SOURCES:
             raise ValueError(
                 f"prefflow: `feature_source` must be one of {FEATURE_SOURCES}, got {self.feature_source!r}.")
@@ -189,10 +210,6 @@ class PrefflowConfig(PreTrainedConfig):
     @classmethod
     def from_pretrained(cls, pretrained_name_or_path, **kwargs):
         """LeRobot's loader, with an older config.json migrated first (`migrate_removed_fields`)."""
-        import json
-        import tempfile
-        from pathlib import Path
-
         path = Path(str(pretrained_name_or_path))
         if not (path / "config.json").is_file():
             return super().from_pretrained(pretrained_name_or_path, **kwargs)

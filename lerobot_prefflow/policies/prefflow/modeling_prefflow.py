@@ -33,11 +33,9 @@ from ...base import (
 )
 from ...data.schema import (
     HUMAN_CHUNK,
-    OUTCOME,
     ROBOT_CHUNK,
     ROLE,
     ROLE_ANCHOR,
-    ROLE_OUTCOME,
     ROLE_PAIR,
     check_pairs_features,
     check_pairs_offset,
@@ -323,9 +321,6 @@ class PrefflowPolicy(PrefflowHubMixin, PreTrainedPolicy):
         if missing:
             raise KeyError(f"prefflow: the batch has no {missing}; train on a dataset made by `prefflow-pairs`.")
         cfg = self.config
-        if cfg.objective == "outcome":
-            tokens, token_mask = self.conditioning(batch)
-            return self._outcome_loss(batch, self.scorer.project_context(tokens), token_mask)
         scored = self.score_batch(batch, create_graph=True, use_cache=True,
                                   noisy_anchors=cfg.lambda_zero > 0)
         pref_loss = cap_loss = zero_loss = scored.zero
@@ -386,20 +381,6 @@ class PrefflowPolicy(PrefflowHubMixin, PreTrainedPolicy):
         finally:
             self.train(was_training)
         return {**metrics.compute(), "n_frames": len(indices)}
-
-    def _outcome_loss(self, batch: dict[str, Tensor], context: Tensor, mask: Tensor) -> tuple[Tensor, dict]:
-        """QGF baseline: F(s, a) as the logit of success, fitted to binary trajectory outcomes."""
-        rows = batch[ROLE].reshape(-1) == ROLE_OUTCOME
-        if OUTCOME not in batch or not rows.any():
-            raise KeyError("prefflow objective=outcome needs rows with role 3 and an `observation.prefflow.outcome` "
-                           "label (the QGF critic dataset of prefflow-bench).")
-        labels = batch[OUTCOME].reshape(-1)[rows].float()
-        actions = batch[HUMAN_CHUNK][rows][:, : self.config.scored_steps].float()
-        logits = self.scorer(context[rows], mask[rows], actions)
-        loss = torch.nn.functional.binary_cross_entropy_with_logits(logits, labels)
-        with torch.no_grad():
-            accuracy = ((logits > 0).float() == labels).float().mean().item()
-        return loss, {"loss": loss.item(), "outcome_accuracy": accuracy, "n_outcome": float(rows.sum())}
 
     # ----------------------------------------------------------------------------------------------------------
     @torch.no_grad()
