@@ -22,7 +22,7 @@ from safetensors.torch import load_file, save_file
 from lerobot_prefflow import load_scorer
 from lerobot_prefflow.base import BaseResolutionError, fingerprint_weights
 from lerobot_prefflow.hub.download import ScorerFolderError
-from lerobot_prefflow.policies.prefflow import modeling_prefflow
+from lerobot_prefflow.policies import frozen_base
 from lerobot_prefflow.policies.prefflow.modeling_prefflow import PrefflowPolicy
 
 from ..test_hub import folder_files, write_hub_cache
@@ -57,7 +57,7 @@ def nothing_loads(monkeypatch):
 
         return raise_
 
-    monkeypatch.setattr(modeling_prefflow, "load_frozen_base", refuse("the base"))
+    monkeypatch.setattr(frozen_base, "load_frozen_base", refuse("the base"))
     monkeypatch.setattr(PrefflowPolicy, "_load_weight_files", classmethod(refuse("the scorer's weights")))
     monkeypatch.setattr(torch, "load", refuse("a pickle (torch.load)"))
     monkeypatch.setattr(pickle, "load", refuse("a pickle"))

@@ -13,12 +13,12 @@ from lerobot.configs import NormalizationMode, PreTrainedConfig
 from lerobot.optim import AdamWConfig
 
 from ...backbones.protocol import FEATURE_SOURCES, FeatureSource
-from ...data.schema import TRAINING_ONLY_PREFIX
+from ..frozen_base_config import FrozenBaseConfigMixin
 
 
 @PreTrainedConfig.register_subclass("flowdagger")
 @dataclass
-class FlowDAggerConfig(PreTrainedConfig):
+class FlowDAggerConfig(FrozenBaseConfigMixin, PreTrainedConfig):
     """Args (beyond LeRobot's common ones):
         base_path, base_revision, base_fingerprint, allow_base_mismatch: the frozen base, as for `prefflow`.
         scored_steps: K, the human chunk's length used as the target's window.
@@ -99,34 +99,9 @@ class FlowDAggerConfig(PreTrainedConfig):
             raise ValueError(
                 f"flowdagger: `feature_source` must be one of {FEATURE_SOURCES}, got {self.feature_source!r}.")
 
-    def validate_features(self) -> None:
-        if not self.base_path:
-            raise ValueError("flowdagger needs a frozen base policy: pass `--policy.base_path=<pi05, pi0 or SmolVLA "
-                             "checkpoint folder or Hub id>`.")
-        self.drop_training_only_features()
-
-    def drop_training_only_features(self) -> None:
-        """A deployed policy never observes the pairs' `observation.prefflow.*` columns (as PrefflowConfig's)."""
-        if self.input_features:
-            self.input_features = {k: v for k, v in self.input_features.items()
-                                   if not k.startswith(TRAINING_ONLY_PREFIX)}
-
     def get_optimizer_preset(self) -> AdamWConfig:
         return AdamWConfig(lr=self.optimizer_lr, betas=self.optimizer_betas, eps=self.optimizer_eps,
                            weight_decay=self.optimizer_weight_decay, grad_clip_norm=self.optimizer_grad_clip_norm)
 
     def get_scheduler_preset(self) -> None:
         return None  # constant lr, as FlowDAgger's default (no decay_steps)
-
-    # Each pairs-dataset frame already carries its chunks: no windowing.
-    @property
-    def observation_delta_indices(self) -> None:
-        return None
-
-    @property
-    def action_delta_indices(self) -> None:
-        return None
-
-    @property
-    def reward_delta_indices(self) -> None:
-        return None

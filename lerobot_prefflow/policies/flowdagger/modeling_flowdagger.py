@@ -22,35 +22,21 @@ network only.
 
 from __future__ import annotations
 
-import builtins
-import logging
 import math
 from collections import deque
-from pathlib import Path
 
 import torch
 from torch import Tensor, nn
 
 from lerobot.policies.chunk import ChunkPolicySpec, ExecutionMode
 from lerobot.policies.common.flow_matching import euler_integrate
-from lerobot.policies.pretrained import PreTrainedPolicy, T
-from lerobot.utils.constants import ACTION
+from lerobot.policies.pretrained import PreTrainedPolicy
 
 from ...backbones.protocol import EncodedObservation
-from ...backbones.registry import make_backbone
-from ...base import (
-    BASE_WEIGHTS,
-    BaseResolutionError,
-    fingerprint_mismatch_message,
-    fingerprint_weights,
-    load_frozen_base,
-    resolve_base,
-)
-from ...data.schema import HUMAN_CHUNK, ROLE, ROLE_PAIR, check_pairs_features, check_pairs_offset
+from ...data.schema import HUMAN_CHUNK, ROLE, ROLE_PAIR
 from ...inversion import euler_sample, invert_euler_perstep_fp
+from ..frozen_base import FrozenBaseMixin
 from .configuration_flowdagger import FlowDAggerConfig
-
-logger = logging.getLogger(__name__)
 
 
 def pooled_features(tokens: Tensor, mask: Tensor) -> Tensor:
@@ -111,7 +97,7 @@ class SteeringNetwork(nn.Module):
         return self.net(features).view(features.shape[0], *self.shape)
 
 
-class FlowDAggerPolicy(PreTrainedPolicy):
+class FlowDAggerPolicy(FrozenBaseMixin, PreTrainedPolicy):
     """A frozen flow-matching base (pi05, pi0, SmolVLA) steered through its initial noise (FlowDAgger)."""
 
     config_class = FlowDAggerConfig
@@ -122,35 +108,10 @@ class FlowDAggerPolicy(PreTrainedPolicy):
         config.validate_features()
         self.config = config
 
-        # The frozen base, verified and fingerprinted exactly as prefflow's.
-        resolved = resolve_base(config.base_path, config.base_revision)
-        base = load_frozen_base(resolved, device=config.device)
-        fingerprint = fingerprint_weights(resolved.path / BASE_WEIGHTS)
-        if config.base_fingerprint is None:
-            config.base_fingerprint = fingerprint
-        elif config.base_fingerprint != fingerprint:
-            message = fingerprint_mismatch_message(config.base_fingerprint, fingerprint, config.base_path,
-                                                   config.base_revision)
-            if not config.allow_base_mismatch:
-                raise BaseResolutionError(message.replace("scorer", "steering network"))
-            logger.warning("%s Continuing because allow_base_mismatch=true.", message)
-        object.__setattr__(self, "_frozen_base", base)  # not a submodule: no parameters, no state_dict entries
-        self.backbone = make_backbone(base, config.feature_source)  # in euler_integrate's time
-
-        chunk, action_dim, k = self.backbone.chunk_size, self.backbone.action_dim, config.scored_steps
-        if config.scored_offset + k > chunk:
-            raise ValueError(f"flowdagger: the human window [scored_offset, scored_offset + K) = "
-                             f"[{config.scored_offset}, {config.scored_offset + k}) exceeds the base's chunk "
-                             f"({chunk} steps).")
-        if config.n_action_steps > chunk:
-            raise ValueError(f"flowdagger: `n_action_steps` ({config.n_action_steps}) exceeds the base's chunk "
-                             f"({chunk}).")
-        if ACTION in config.output_features and config.output_features[ACTION].shape[0] != action_dim:
-            raise ValueError(f"flowdagger: the dataset's actions have {config.output_features[ACTION].shape[0]} "
-                             f"dims but the base acts in {action_dim}.")
-        if dataset_meta is not None:
-            check_pairs_features(dataset_meta.features, k, action_dim)
-            check_pairs_offset(Path(dataset_meta.root), config.scored_offset)
+        # The frozen base, verified and fingerprinted exactly as prefflow's; shapes checked against it.
+        self.attach_frozen_base(config, "steering network")
+        chunk = self.backbone.chunk_size
+        self.check_base_shapes(config, dataset_meta)
 
         # The only trainable part.
         self.steering = SteeringNetwork(self.backbone.conditioning_dim, chunk, self.backbone.padded_action_dim,
@@ -161,26 +122,8 @@ class FlowDAggerPolicy(PreTrainedPolicy):
 
     # ----------------------------------------------------------------------------------------------------------
     @property
-    def base(self) -> PreTrainedPolicy:
-        return self._frozen_base
-
-    @property
     def num_steps(self) -> int:
         return self.config.num_inference_steps or self.backbone.num_inference_steps
-
-    def _apply(self, fn, recurse=True):
-        # `.to(device)` must move the (unregistered) base too.
-        super()._apply(fn, recurse)
-        base = self.__dict__.get("_frozen_base")
-        if base is not None:
-            base._apply(fn, recurse)
-        return self
-
-    @classmethod
-    def from_pretrained(cls: builtins.type[T], pretrained_name_or_path: str | Path, *, strict: bool = True,
-                        **kwargs) -> T:
-        """LeRobot's loader, strict by default: a checkpoint must hold every steering tensor (and nothing else)."""
-        return super().from_pretrained(pretrained_name_or_path, strict=strict, **kwargs)
 
     def get_optim_params(self) -> dict:
         return self.steering.parameters()

@@ -18,8 +18,8 @@ from lerobot.optim import AdamWConfig, CosineDecayWithWarmupSchedulerConfig
 from lerobot.policies.rtc.configuration_rtc import RTCConfig
 
 from ...backbones.protocol import FEATURE_SOURCES, FeatureSource
-from ...data.schema import TRAINING_ONLY_PREFIX
 from ...guidance_config import FLAT_FIELDS, GuidanceConfig, nest_flat_fields
+from ..frozen_base_config import FrozenBaseConfigMixin
 
 logger = logging.getLogger(__name__)
 
@@ -92,7 +92,7 @@ InferenceMode = Literal["guided", "rerank", "base"]
 
 @PreTrainedConfig.register_subclass("prefflow")
 @dataclass
-class PrefflowConfig(PreTrainedConfig):
+class PrefflowConfig(FrozenBaseConfigMixin, PreTrainedConfig):
     # --- The frozen base -------------------------------------------------------------------------------------
     # A pi05-family checkpoint: a local `pretrained_model` folder or a Hub id. Never trained, never saved here.
     base_path: str | None = None
@@ -223,22 +223,6 @@ class PrefflowConfig(PreTrainedConfig):
         config.pretrained_path = path
         return config
 
-    def validate_features(self) -> None:
-        if not self.base_path:
-            raise ValueError(
-                "prefflow needs a frozen base policy: pass `--policy.base_path=<pi05, pi0 or SmolVLA checkpoint folder "
-                "or Hub id>`."
-            )
-        self.drop_training_only_features()
-
-    def drop_training_only_features(self) -> None:
-        """Keep only what a deployed policy observes in `input_features`: lerobot-train lists every dataset column,
-        the pairs' `observation.prefflow.*` ones included, but LeRobot 0.7 admits a checkpoint to a simulator
-        (`lerobot.envs.utils.validate_checkpoint`) or the policy server only if every input feature is provided."""
-        if self.input_features:
-            self.input_features = {k: v for k, v in self.input_features.items()
-                                   if not k.startswith(TRAINING_ONLY_PREFIX)}
-
     def get_optimizer_preset(self) -> AdamWConfig:
         return AdamWConfig(
             lr=self.optimizer_lr,
@@ -255,16 +239,3 @@ class PrefflowConfig(PreTrainedConfig):
             num_warmup_steps=self.scheduler_warmup_steps,
             num_decay_steps=self.scheduler_decay_steps,
         )
-
-    # Each pairs-dataset frame already carries its chunks (see lerobot_prefflow.data.schema): no windowing.
-    @property
-    def observation_delta_indices(self) -> None:
-        return None
-
-    @property
-    def action_delta_indices(self) -> None:
-        return None
-
-    @property
-    def reward_delta_indices(self) -> None:
-        return None

@@ -8,7 +8,6 @@ with preference guidance, with reranking, or plainly.
 
 from __future__ import annotations
 
-import builtins
 import logging
 from collections import deque
 from dataclasses import dataclass
@@ -18,27 +17,15 @@ import torch
 from torch import Tensor
 
 from lerobot.policies.chunk import ChunkPolicySpec, ExecutionMode
-from lerobot.policies.pretrained import PreTrainedPolicy, T
+from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.policies.rtc.modeling_rtc import RTCProcessor
-from lerobot.utils.constants import ACTION
 
-from ...backbones.registry import make_backbone
-from ...base import (
-    BASE_WEIGHTS,
-    BaseResolutionError,
-    fingerprint_mismatch_message,
-    fingerprint_weights,
-    load_frozen_base,
-    resolve_base,
-)
 from ...data.schema import (
     HUMAN_CHUNK,
     ROBOT_CHUNK,
     ROLE,
     ROLE_ANCHOR,
     ROLE_PAIR,
-    check_pairs_features,
-    check_pairs_offset,
 )
 from ...feature_cache import stop_decoding_videos
 from ...guidance import (
@@ -64,6 +51,7 @@ from ...metrics import PairMetrics
 from ...scorer import PreferenceScorer
 from ...scoring import score_and_gradient
 from .configuration_prefflow import PrefflowConfig
+from ..frozen_base import FrozenBaseMixin
 from .hub_mixin import PrefflowHubMixin
 
 logger = logging.getLogger(__name__)
@@ -84,7 +72,7 @@ class ScoredBatch:
     other_scores: Tensor | None = None  # (P,) F(s_i, h_j), h_j a pair's human chunk from another episode
 
 
-class PrefflowPolicy(PrefflowHubMixin, PreTrainedPolicy):
+class PrefflowPolicy(PrefflowHubMixin, FrozenBaseMixin, PreTrainedPolicy):
     """A frozen flow-matching base (pi05, pi0, SmolVLA) guided by a preference scorer learned from human takeovers."""
 
     config_class = PrefflowConfig
@@ -96,41 +84,11 @@ class PrefflowPolicy(PrefflowHubMixin, PreTrainedPolicy):
         self.config = config
 
         # 1. The frozen base, fingerprinted (a scorer on another base is refused before its weights load), verified.
-        resolved = resolve_base(config.base_path, config.base_revision)
-        fingerprint = fingerprint_weights(resolved.path / BASE_WEIGHTS)
-        if config.base_fingerprint is None:
-            config.base_fingerprint = fingerprint
-        elif config.base_fingerprint != fingerprint:
-            message = fingerprint_mismatch_message(config.base_fingerprint, fingerprint, config.base_path,
-                                                   config.base_revision)
-            if not config.allow_base_mismatch:
-                raise BaseResolutionError(message)
-            logger.warning("%s Continuing because allow_base_mismatch=true.", message)
-        base = load_frozen_base(resolved, device=config.device)
-        object.__setattr__(self, "_frozen_base", base)  # not a submodule: no parameters, no state_dict entries
-        self.backbone = make_backbone(base, config.feature_source)  # in euler_integrate's time
+        resolved, fingerprint = self.attach_frozen_base(config, "scorer")
 
         # 2. Shapes agree between the config, the base and the data.
         k, action_dim = config.scored_steps, self.backbone.action_dim
-        if config.scored_offset + k > self.backbone.chunk_size:
-            raise ValueError(
-                f"prefflow: the scored window [scored_offset, scored_offset + K) = [{config.scored_offset}, "
-                f"{config.scored_offset + k}) is larger than the base's chunk ({self.backbone.chunk_size} steps). "
-                f"Use scored_offset + K ≤ {self.backbone.chunk_size}."
-            )
-        if config.n_action_steps > self.backbone.chunk_size:
-            raise ValueError(
-                f"prefflow: `n_action_steps` ({config.n_action_steps}) exceeds the base's chunk "
-                f"({self.backbone.chunk_size})."
-            )
-        if ACTION in config.output_features and config.output_features[ACTION].shape[0] != action_dim:
-            raise ValueError(
-                f"prefflow: the dataset's actions have {config.output_features[ACTION].shape[0]} dims but the base "
-                f"acts in {action_dim}. Convert takeovers recorded on the base's robot (same action space)."
-            )
-        if dataset_meta is not None:
-            check_pairs_features(dataset_meta.features, k, action_dim)
-            check_pairs_offset(Path(dataset_meta.root), config.scored_offset)
+        self.check_base_shapes(config, dataset_meta)
         if config.num_inference_steps is None:  # else PrefflowConfig checked the schedule against it
             try:
                 config.guidance.schedule_spec().check(self.backbone.num_inference_steps)
@@ -198,24 +156,6 @@ class PrefflowPolicy(PrefflowHubMixin, PreTrainedPolicy):
         return encoded.tokens, encoded.mask
 
     # ----------------------------------------------------------------------------------------------------------
-    @property
-    def base(self) -> PreTrainedPolicy:
-        return self._frozen_base
-
-    def _apply(self, fn, recurse=True):
-        # `.to(device)` must move the (unregistered) base too.
-        super()._apply(fn, recurse)
-        base = self.__dict__.get("_frozen_base")
-        if base is not None:
-            base._apply(fn, recurse)
-        return self
-
-    @classmethod
-    def from_pretrained(cls: builtins.type[T], pretrained_name_or_path: str | Path, *, strict: bool = True,
-                        **kwargs) -> T:
-        """LeRobot's loader, strict by default: a scorer checkpoint must hold every scorer tensor."""
-        return super().from_pretrained(pretrained_name_or_path, strict=strict, **kwargs)
-
     def get_optim_params(self) -> dict:
         return self.scorer.parameters()
 
