@@ -118,6 +118,64 @@ def test_imports_run_down_the_layers():
     assert {g for layer in LAYERS for g in layer} >= {n.split(".")[1] for n in mods if n != "lerobot_prefflow"}
 
 
+# A function-local import defers a cost: right for a heavy or optional dependency that a light module must not pull
+# in when it is imported (LeRobot's plugin discovery imports every config; `--help` stays fast), pointless for the
+# standard library or for a project module that is light itself. `pty` exists on POSIX only.
+HEAVY = {"torch", "lerobot", "transformers", "mujoco", "matplotlib", "huggingface_hub", "pyarrow", "pandas", "av",
+         "datasets", "gymnasium", "PIL", "cv2", "tokenizers", "safetensors", "accelerate"}
+LOCAL_ALLOWED = {"pty"}
+
+
+def _targets(node, package: str, known: set[str]) -> list[str]:
+    if isinstance(node, ast.Import):
+        return [alias.name for alias in node.names]
+    base = node.module or ""
+    if node.level:
+        base = ".".join(package.split(".")[: len(package.split(".")) - node.level + 1])
+        base = f"{base}.{node.module}" if node.module else base
+    return [f"{base}.{alias.name}" if f"{base}.{alias.name}" in known else base for alias in node.names]
+
+
+def heavy_modules() -> set[str]:
+    """Project modules whose import, at module level and through their packages, loads a `HEAVY` dependency."""
+    mods = modules()
+    known = set(mods)
+    direct: dict[str, set[str]] = {}
+    for name, path in mods.items():
+        package = name if path.name == "__init__.py" else name.rpartition(".")[0]
+        tree = ast.parse(path.read_text())
+        scopes = [n for n in tree.body if not isinstance(n, ast.FunctionDef | ast.AsyncFunctionDef | ast.ClassDef)]
+        found = {t for n in scopes for node in ast.walk(n) if isinstance(node, ast.Import | ast.ImportFrom)
+                 for t in _targets(node, package, known)}
+        parents = {".".join(name.split(".")[:i]) for i in range(2, len(name.split(".")))}
+        direct[name] = (found | parents) - {name}
+    heavy = {n for n, found in direct.items() if {t.split(".")[0] for t in found} & HEAVY}
+    while True:
+        more = {n for n, found in direct.items() if n not in heavy and found & heavy}
+        if not more:
+            return heavy
+        heavy |= more
+
+
+def test_function_local_imports_are_for_heavy_dependencies_only():
+    mods, heavy = modules(), heavy_modules()
+    known, stdlib = set(mods), set(sys.stdlib_module_names)
+    needless = []
+    for name, path in mods.items():
+        package = name if path.name == "__init__.py" else name.rpartition(".")[0]
+        for fn in ast.walk(ast.parse(path.read_text())):
+            if not isinstance(fn, ast.FunctionDef | ast.AsyncFunctionDef):
+                continue
+            for node in ast.walk(fn):
+                if isinstance(node, ast.Import | ast.ImportFrom):
+                    for target in _targets(node, package, known):
+                        top = target.split(".")[0]
+                        light_project = target in known and target not in heavy and target != "lerobot_prefflow"
+                        if top not in LOCAL_ALLOWED and (top in stdlib or top == "numpy" or light_project):
+                            needless.append(f"{path.relative_to(PACKAGE.parent)}:{node.lineno} {target}")
+    assert needless == []
+
+
 def test_the_checker_sees_function_local_imports(tmp_path):
     mods = {"lerobot_prefflow.a", "lerobot_prefflow.b"}
     (tmp_path / "a.py").write_text("def f():\n    from .b import g\n")

@@ -25,6 +25,9 @@ Output episodes mirror source episodes (takeover rollouts and demos kept apart),
 
 from __future__ import annotations
 
+import json
+from pathlib import Path
+
 # Columns that only the training loss reads; a deployed policy never receives them (see
 # PrefflowConfig.validate_features).
 TRAINING_ONLY_PREFIX = "observation.prefflow."
@@ -83,9 +86,6 @@ PAIRS_META = "meta/prefflow_pairs.json"  # written by prefflow-pairs: its settin
 def pairs_offset(root) -> int:
     """The `--scored_offset` a pairs dataset was converted with (0 when its metadata does not say: datasets made
     before the option existed, and synthetic ones, used the first K steps)."""
-    import json
-    from pathlib import Path
-
     path = Path(root) / PAIRS_META
     if not path.is_file():
         return 0

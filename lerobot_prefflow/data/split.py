@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from .plan import Plan
+from .schema import PAIRS_META
 
 HOLDOUT_SUFFIX = "_holdout"
 
@@ -65,8 +66,6 @@ def holdout_location(root: Path, repo_id: str) -> tuple[Path, str]:
 
 def read_pairs_meta(root: str | Path) -> dict | None:
     """A pairs dataset's `meta/prefflow_pairs.json`, or None when it has none (synthetic datasets)."""
-    from .schema import PAIRS_META
-
     path = Path(root) / PAIRS_META
     return json.loads(path.read_text()) if path.is_file() else None
 

@@ -22,6 +22,7 @@ from .presets import Preset
 from .protocol import run_task
 from .report import machine_description, write_report
 from .stages import STAGE_FILE
+from .stats import wilson_interval
 
 STAGES = ("demos", "base", "takeovers", "pairs", "scorers", "baselines", "evaluations", "report")
 logger = logging.getLogger("prefflow-bench")
@@ -156,8 +157,6 @@ TABLE_I = {"frozen": "Frozen base", "constant": "Constant correction", "shuffled
 
 def summary_lines(results: dict) -> list[str]:
     """Table I as the terminal shows it at the end of a run: success and 95 % Wilson interval per task and method."""
-    from .stats import wilson_interval
-
     tasks, methods = results["tasks"], results["methods"]
     lines = [f"  {'method':<26}" + "".join(f"{t:>22}" for t in tasks)]
     for key, label in TABLE_I.items():

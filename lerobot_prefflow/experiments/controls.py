@@ -21,6 +21,7 @@ import dataclasses
 from collections.abc import Callable
 from pathlib import Path
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -80,7 +81,6 @@ def _pooled_distance(bank: Tensor, bank_mask: Tensor, tokens: Tensor, mask: Tens
 def mean_pair_difference(pairs_root: str | Path, scored_steps: int | None = None) -> Tensor:
     """Mean (human − robot) action over every pair and chunk step of a pairs dataset, (A,), in the robot's action
     units (as the chunks are stored); anchors and outcome rows are left out. `scored_steps`: the first K steps."""
-    import numpy as np
     import pandas as pd
 
     files = sorted((Path(pairs_root) / "data").rglob("*.parquet"))

@@ -16,6 +16,7 @@ import os
 import shutil
 from pathlib import Path
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -45,7 +46,6 @@ def write_label_flipped_pairs(src: str | Path, dst: str | Path, fraction: float,
     Returns (and writes to `dst/meta/prefflow_label_flips.json`) the fraction, the seed, the pairs and the flipped
     dataset indices. `dst` must not exist.
     """
-    import numpy as np
     import pyarrow as pa
     import pyarrow.parquet as pq
 

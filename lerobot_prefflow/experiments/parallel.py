@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import multiprocessing
 import os
 import signal
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 
 from .console import Console, output_to
@@ -52,8 +54,6 @@ def build_task_in_worker(preset: Preset, workdir: Path, force: tuple[str, ...], 
     (benchmarks/parallel_scorers.py, docs/benchmarks.md). Base training gains nothing from it and loses nothing
     either (18.7 min for a base beside another task's stages, against 9.3 min alone).
     """
-    import multiprocessing
-
     # A spawned worker inherits "spawn" as its default start method; LeRobot's per-episode video encoding pool
     # would then re-import everything for every episode (3 s of recording became 130 s). Fork, as a plain run does.
     if "fork" in multiprocessing.get_all_start_methods():
@@ -80,9 +80,6 @@ def build_task_in_worker(preset: Preset, workdir: Path, force: tuple[str, ...], 
 def build_tasks_in_parallel(preset: Preset, workdir: Path, force: tuple[str, ...], until: str, jobs: int,
                             quiet: bool = False) -> dict:
     """Build every task's stages in `jobs` worker processes (a task per worker at a time); returns what they built."""
-    import multiprocessing
-    from concurrent.futures import ProcessPoolExecutor, as_completed
-
     context = multiprocessing.get_context("spawn")
     running = context.Value("i", 0)
     logger.info("building %d tasks in %d worker processes, the cores shared among the tasks running",

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from dataclasses import asdict, dataclass, field
 
 
@@ -114,8 +115,6 @@ PRESETS["main"] = Preset(**{**PRESETS["paper"].to_dict(), "name": "main", "tasks
 
 def with_overrides(preset: Preset, settings: list[str]) -> Preset:
     """`preset` with `KEY=VALUE` settings (JSON values; lists become tuples), e.g. a smaller run of the same stages."""
-    import json
-
     fields = set(preset.to_dict()) - {"name"}
     changes = {}
     for setting in settings:

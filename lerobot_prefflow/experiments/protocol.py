@@ -9,6 +9,8 @@ import json
 import statistics
 import time
 
+import numpy as np
+
 from .controls import run_controls
 from .pipeline import SCORER_VARIANTS, Benchmark, episodes_for_data_size
 
@@ -218,7 +220,6 @@ def run_task(bench: Benchmark, task: str, until: str, measure_latency_now: bool 
 
 def measure_latency(bench: Benchmark, task: str, scorer, lam: float) -> dict:
     """Chunk latency of base / guided / rerank modes on one real observation, measured in this run."""
-    import numpy as np
     import torch
 
     from lerobot.envs import preprocess_observation

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import platform
 from pathlib import Path
 
@@ -162,8 +163,6 @@ def _tuning_agreement(results: dict, tasks: list[str]) -> list[str]:
 
 
 def machine_description() -> str:
-    import os
-
     return f"{platform.platform()}, {os.cpu_count()} CPU cores, Python {platform.python_version()}, no GPU"
 
 

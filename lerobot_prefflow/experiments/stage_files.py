@@ -10,6 +10,8 @@ import os
 from dataclasses import asdict
 from pathlib import Path
 
+import numpy as np
+
 from lerobot_prefflow.sim import SIM_VERSION
 
 
@@ -59,7 +61,6 @@ def write_deployed_checkpoint(trained: Path, out: Path, flow_steps: int) -> Path
 def _pairs_counts(root: Path) -> dict:
     from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
 
-    import numpy as np
     import pandas as pd
 
     meta = LeRobotDatasetMetadata(f"local/{root.name}", root=root)
@@ -72,7 +73,6 @@ def _pairs_counts(root: Path) -> dict:
 
 def pair_episode_table(root: Path) -> dict[int, tuple[float, int]]:
     """Output episode → (role, source episode) of a pairs dataset (role 1 = pairs, 2 = anchors)."""
-    import numpy as np
     import pandas as pd
 
     table: dict[int, tuple[float, int]] = {}

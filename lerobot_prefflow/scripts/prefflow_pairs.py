@@ -11,7 +11,10 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from ..data.pairs_config import PairsConfig, PairsError
+from ..atomic import free_bytes, human_bytes, is_disk_full
+from ..data.convert import run
+from ..data.pairs_config import PairsConfig, PairsError, output_paths
+from ..unfinalized import unfinalized_recording, unsaved_episodes
 
 
 def parse_args(argv: Sequence[str] | None = None) -> PairsConfig:
@@ -27,9 +30,6 @@ def _folder_bytes(path) -> int:
 
 def disk_full_message(cfg: PairsConfig, err: BaseException) -> str:
     """What a full disk means for a conversion: where, how much is free, about how much it needs, and the fix."""
-    from ..atomic import free_bytes, human_bytes
-    from ..data.pairs_config import output_paths
-
     root, work = output_paths(cfg)
     inputs = [Path(r).expanduser() for r in (cfg.takeovers.root, cfg.demos.root if cfg.demos.repo_id else None)
               if r]
@@ -48,8 +48,6 @@ def disk_full_message(cfg: PairsConfig, err: BaseException) -> str:
 def check_recordings(cfg: PairsConfig) -> str | None:
     """Local inputs that a recorder left unfinished: a recording killed before LeRobot finalized it is refused,
     named as such (sources.py would call its data file damaged); episodes recorded but never saved are noted."""
-    from ..unfinalized import unfinalized_recording, unsaved_episodes
-
     for source, option in ((cfg.takeovers, "--takeovers"), (cfg.demos, "--demos")):
         if not (source.repo_id and source.root):
             continue
@@ -68,7 +66,6 @@ def check_recordings(cfg: PairsConfig) -> str | None:
 def main(argv: Sequence[str] | None = None) -> int:
     cfg = parse_args(argv)  # before the imports below, so that --help is quick
     from ..base import BaseResolutionError
-    from ..data.convert import run
     from ..data.robot_chunks import IncompatibleBaseError
 
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
@@ -82,8 +79,6 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"prefflow-pairs: error: {err}", file=sys.stderr)
         return 2
     except Exception as err:
-        from ..atomic import is_disk_full
-
         if not is_disk_full(err):
             raise
         print(f"prefflow-pairs: error: {disk_full_message(cfg, err)}", file=sys.stderr)

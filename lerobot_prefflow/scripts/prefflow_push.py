@@ -5,9 +5,11 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import shutil
 import sys
 from pathlib import Path
 
+from ..atomic import partial_sibling, remove_stale_partials, replace_folder
 from ..hub.card_metrics import DEFAULT_METRIC_FRAMES
 
 
@@ -21,9 +23,6 @@ def stage_dry_run(target: Path, stage) -> Path:
     """`--dry_run DIR`: stage into a hidden sibling of DIR and move it into place only when complete, so that a
     kill leaves DIR absent (or as an earlier dry run left it), never half written. An existing DIR is replaced only
     if it is empty or an earlier dry run's (a prefflow config.json); any other folder is refused, not deleted."""
-    import shutil
-
-    from ..atomic import partial_sibling, remove_stale_partials, replace_folder
     from ..hub.upload import PushError
 
     target = target.expanduser().absolute()

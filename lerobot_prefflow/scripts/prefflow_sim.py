@@ -22,6 +22,8 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
+
 from lerobot_prefflow.sim.tasks import SPLITS, TASKS
 
 
@@ -183,8 +185,6 @@ def cmd_expert_eval(args) -> int:
 
 
 def cmd_speed(args) -> int:
-    import numpy as np
-
     from lerobot_prefflow.sim.expert import ScriptedExpert
     from lerobot_prefflow.sim.recording import make_env
 
@@ -210,7 +210,6 @@ def cmd_speed(args) -> int:
 
 
 def cmd_montage(args) -> int:
-    import numpy as np
     from PIL import Image, ImageDraw
 
     from lerobot_prefflow.sim.env import PrefFlowInsertionEnv

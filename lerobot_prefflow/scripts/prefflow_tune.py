@@ -25,6 +25,9 @@ import logging
 import sys
 from pathlib import Path
 
+from ..data.schema import pairs_offset
+from ..data.split import read_pairs_meta, source_episodes
+
 logger = logging.getLogger("prefflow-tune")
 
 
@@ -84,8 +87,6 @@ def _scorer_folder(path: str) -> tuple[Path, bool]:
 
 
 def _holdout(args, tuning):
-    from ..data.split import read_pairs_meta, source_episodes
-
     if not args.holdout_root:
         raise tuning.TuningError("Name the held-out pairs: `--holdout.root=<output.root>_holdout` (made by "
                                  "`prefflow-pairs ... --holdout_fraction=0.2`).")
@@ -109,8 +110,6 @@ def _holdout(args, tuning):
 
 def _check_scorer(folder: Path, label: str, meta: dict, root: Path, tuning) -> dict:
     """Base and episode checks of one scorer against the held-out pairs, before anything is loaded."""
-    from ..data.schema import pairs_offset
-
     config = json.loads((folder / "config.json").read_text())
     if config.get("type") != "prefflow":
         raise tuning.TuningError(f"{label} is a `{config.get('type')}` checkpoint, not a prefflow scorer; pass the "

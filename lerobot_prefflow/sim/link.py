@@ -27,6 +27,8 @@ import threading
 import time
 from pathlib import Path
 
+import numpy as np
+
 HUMAN_FILE = "human.jsonl"
 KEYBOARD_FILE = "keyboard.jsonl"
 
@@ -84,13 +86,8 @@ def read_all(path: str | Path) -> list[dict]:
 
 
 def _jsonable(value):
-    try:
-        import numpy as np
-
-        if isinstance(value, np.generic):
-            return value.item()
-        if isinstance(value, np.ndarray):
-            return value.tolist()
-    except ImportError:  # pragma: no cover
-        pass
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, np.ndarray):
+        return value.tolist()
     raise TypeError(f"not JSON serialisable: {type(value).__name__}")

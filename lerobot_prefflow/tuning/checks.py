@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+from ..data.split import read_pairs_meta, source_episodes
 from .metrics import TuningError
 
 
@@ -28,8 +29,6 @@ def check_same_base(scorer_config: dict, holdout_meta: dict, scorer_path: str, h
 def training_pairs_meta(scorer_dir: Path) -> tuple[dict | None, dict | None, str]:
     """The scorer's training pairs meta (from train_config.json's dataset), its dataset config, and where it was
     looked for (or why not)."""
-    from ..data.split import read_pairs_meta
-
     path = scorer_dir / "train_config.json"
     if not path.is_file():
         return None, None, f"{path} does not exist"
@@ -49,8 +48,6 @@ def training_pairs_meta(scorer_dir: Path) -> tuple[dict | None, dict | None, str
 
 def check_no_overlap(holdout_meta: dict, holdout_root: str | Path, scorer_dir: Path) -> dict:
     """Refuse held-out episodes the scorer was trained on. Returns what was checked (for tuning.json)."""
-    from ..data.split import source_episodes
-
     train_meta, dataset, where = training_pairs_meta(scorer_dir)
     if train_meta is None:
         return {"checked": False, "reason": where}

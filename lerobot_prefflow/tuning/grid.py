@@ -11,6 +11,7 @@ import torch
 from torch import Tensor
 
 from ..data.schema import HUMAN_CHUNK, ROBOT_CHUNK, ROLE, ROLE_ANCHOR, ROLE_PAIR, SEED, SOURCE_EPISODE, SOURCE_FRAME
+from ..data.windows import pair_seed
 from .metrics import MIN_GAP, Candidate, CandidateAccumulator, TuningError, anchor_move, gap_metrics
 
 
@@ -71,7 +72,6 @@ def row_noise(raw: dict, seed: int, chunk_size: int, padded_dim: int) -> Tensor:
     """One noise tensor per row: a pair's recorded seed (so λ = 0 reproduces its robot chunk), for an anchor a seed
     from (`seed`, source episode, frame). The same noise for every candidate: the comparison is paired."""
     from ..data.robot_chunks import seeded_noise
-    from ..data.windows import pair_seed
 
     seeds = [int(s) if int(s) >= 0 else pair_seed(seed, int(e), int(f))
              for s, e, f in zip(raw[SEED].reshape(-1), raw[SOURCE_EPISODE].reshape(-1), raw[SOURCE_FRAME].reshape(-1),

@@ -4,9 +4,12 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import tempfile
 from collections.abc import Sequence
 from pathlib import Path
 
+from ..atomic import write_text
+from ..guidance_config import nest_flat_fields
 from .grid import GridResult
 from .metrics import Candidate, SelectionRule, TuningError
 
@@ -82,12 +85,7 @@ def write_choice(checkpoint: Path, candidate: Candidate, record: dict) -> None:
     """Write the chosen settings into `checkpoint/config.json`'s `guidance` and `tuning.json` beside it, each
     atomically, after checking that the new config still loads (with its policy type's own loader, which migrates
     an older config.json; its flat guidance fields are nested here first, so none is left stale)."""
-    import tempfile
-
     from lerobot.configs.policies import PreTrainedConfig
-
-    from ..atomic import write_text
-    from ..guidance_config import nest_flat_fields
 
     config_path = checkpoint / "config.json"
     config, _ = nest_flat_fields(json.loads(config_path.read_text()))

@@ -15,6 +15,7 @@ import hashlib
 import json
 import os
 import re
+import shutil
 import string
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -107,8 +108,6 @@ def materialize_vlm(spec: VLMSpec, root: str | Path | None = None) -> Path:
     Idefics3Processor(image_processor=Idefics3ImageProcessor(), tokenizer=tokenizer,
                       image_seq_len=tokens_per_image).save_pretrained(tmp)
     if (dest / "processor_config.json").is_file():  # another process finished first: keep its copy
-        import shutil
-
         shutil.rmtree(tmp, ignore_errors=True)
         return dest
     return replace_folder(tmp, dest)
