@@ -188,3 +188,13 @@ def test_lerobot_train_trains_flowdagger_on_pairs(base_dir, pairs_dir, tmp_path)
     with torch.inference_mode():
         action = post(policy.select_action(pre(raw_batch(2))))
     assert action.shape == (2, ACTION_DIM) and torch.isfinite(action).all()
+
+
+def test_the_sim_adapter_draws_the_noise_the_policy_samples_from(policy):
+    """Batched sim evaluation draws each episode's ε itself: for FlowDAgger it must have the base's padded shape
+    (the config has no chunk_size of its own), as the base's own `sample_noise` gives."""
+    from lerobot_prefflow.sim.takeovers import LeRobotPolicyAdapter
+
+    adapter = LeRobotPolicyAdapter.__new__(LeRobotPolicyAdapter)  # only the policy matters for the noise's shape
+    adapter.policy = policy
+    assert adapter.noise_shape() == tuple(policy.backbone.sample_noise(1, torch.device("cpu")).shape) == (1, 50, 32)

@@ -20,7 +20,7 @@ from .parallel import build_tasks_in_parallel, exit_on_signal
 from .pipeline import Benchmark
 from .presets import Preset
 from .protocol import run_task
-from .report import machine_description, write_report
+from .report import code_version, machine_description, write_report
 from .stages import STAGE_FILE
 
 STAGES = ("demos", "base", "takeovers", "pairs", "scorers", "baselines", "evaluations", "report")
@@ -60,7 +60,8 @@ def aggregate(preset: Preset, per_task: dict[str, dict]) -> dict:
                 grad.setdefault(key, {})[task] = norms
     first = per_task[tasks[0]]
     return {
-        "preset": preset.to_dict(), "tasks": tasks, "machine": machine_description(), "methods": methods,
+        "preset": preset.to_dict(), "tasks": tasks, "machine": machine_description(), "code": code_version(),
+        "methods": methods,
         "chosen_lambda": {t: per_task[t].get("chosen_lambda") for t in tasks},
         "adjusted_lambda": {t: per_task[t].get("adjusted_lambda") for t in tasks},
         "validation_sweeps": {t: per_task[t].get("validation_sweep") for t in tasks},
@@ -124,7 +125,7 @@ def run_benchmark(preset: Preset, workdir: Path, docs: Path, *, stage: str = "re
             console.finish()
     finally:  # an interrupted invocation is recorded too, so that the wall clock of a resumed run adds up
         invocations = record_invocation(workdir, {
-            "command": command,
+            "command": command, **code_version(),
             "started": time.strftime("%Y-%m-%dT%H:%M:%S", time.gmtime(started)), "jobs": jobs,
             "wall_seconds": round(time.time() - started, 1),
             "stages_built": stages_built_since(workdir, preset.tasks, started),

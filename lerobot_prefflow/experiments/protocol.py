@@ -109,7 +109,9 @@ def run_task(bench: Benchmark, task: str, until: str, measure_latency_now: bool 
     if p.tune_episodes:  # held-out takeovers (their own seeds): pairs no scorer trains on
         tune_takeovers = bench.takeovers(task, base, n_episodes=p.tune_episodes, name="takeovers_tune",
                                          seed_offset=TUNE_SEED_OFFSET)
-        heldout = bench.pairs(task, base, tune_takeovers, demos, name="pairs_tune")
+        # Their anchors come from demos of their own too: the scorer's zero-gradient anchors are its training data.
+        tune_demos = bench.demos(task, n_episodes=p.tune_episodes, name="demos_tune", seed_offset=TUNE_SEED_OFFSET)
+        heldout = bench.pairs(task, base, tune_takeovers, tune_demos, name="pairs_tune")
     if len(p.feature_sources) > 1:
         if heldout is None:
             raise ValueError("choosing the feature source offline needs held-out takeovers: set tune_episodes")

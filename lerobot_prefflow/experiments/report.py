@@ -161,6 +161,21 @@ def _tuning_agreement(results: dict, tasks: list[str]) -> list[str]:
     return md + [""]
 
 
+def code_version(exclude: tuple[str, ...] = ()) -> dict:
+    """The repository's commit and whether its package tree had changes (`exclude`: paths under the package that do
+    not count); None outside a git checkout. Results name it so a table can be traced to the code that made it."""
+    import subprocess
+
+    from lerobot_prefflow.package_data import PACKAGE_ROOT
+
+    def git(*args: str) -> str | None:
+        proc = subprocess.run(["git", "-C", str(PACKAGE_ROOT), *args], capture_output=True, text=True)
+        return proc.stdout.strip() if proc.returncode == 0 else None
+
+    dirty = git("status", "--porcelain", "--", ".", *(f":!{path}" for path in exclude))
+    return {"git_commit": git("rev-parse", "HEAD"), "git_dirty": None if dirty is None else bool(dirty)}
+
+
 def machine_description() -> str:
     import os
 

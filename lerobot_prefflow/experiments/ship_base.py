@@ -14,7 +14,6 @@ import json
 import logging
 import shlex
 import shutil
-import subprocess
 import sys
 from pathlib import Path
 
@@ -24,19 +23,15 @@ from lerobot_prefflow.sim import SIM_VERSION
 
 from .pipeline import BASE_CONFIG, Benchmark, _last_metrics
 from .presets import PRESETS, Preset
+from .report import code_version
 from .shipped_base import PROVENANCE, SHIPPED_ROOT, fingerprint
 from .stages import STAGE_FILE, stage_key
 
 
 def _git_commit() -> dict:
-    """The repository's commit (and whether its tree had changes) when the base was shipped; None outside git."""
-    def git(*args: str) -> str | None:
-        proc = subprocess.run(["git", "-C", str(PACKAGE_ROOT), *args], capture_output=True, text=True)
-        return proc.stdout.strip() if proc.returncode == 0 else None
-
-    # Changes to the package's code (the shipped bases aside) mean the commit alone does not reproduce the base.
-    return {"git_commit": git("rev-parse", "HEAD"),
-            "git_dirty": bool(git("status", "--porcelain", "--", ".", ":!shipped_bases"))}
+    """The commit the base was shipped from; changes to the package's code (the shipped bases aside) mean the commit
+    alone does not reproduce the base."""
+    return code_version(exclude=("shipped_bases",))
 
 
 def _without_paths(argv: list[str]) -> list[str]:

@@ -299,10 +299,10 @@ class LeRobotPolicyAdapter:
     def noise_shape(self) -> tuple[int, ...]:
         """Shape of one episode's initial flow noise per chunk, as the policy itself would draw it."""
         cfg = self.policy.config
-        if getattr(self.policy, "name", None) == "prefflow":
-            backbone = self.policy.backbone
-            candidates = cfg.rerank_candidates if cfg.inference_mode == "rerank" else 1
-            return (candidates, backbone.chunk_size, backbone.padded_action_dim)
+        backbone = getattr(self.policy, "backbone", None)  # a policy over a frozen base (prefflow, flowdagger)
+        if backbone is not None:
+            rerank = getattr(self.policy, "name", None) == "prefflow" and cfg.inference_mode == "rerank"
+            return (cfg.rerank_candidates if rerank else 1, backbone.chunk_size, backbone.padded_action_dim)
         return (1, cfg.chunk_size, cfg.max_action_dim)
 
     def act_chunks(self, observations: Sequence[dict], task: str, generators: Sequence) -> np.ndarray:
