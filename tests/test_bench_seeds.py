@@ -90,3 +90,31 @@ def test_every_method_is_paired_against_preferenceflow_and_outcomes_are_required
     err = capsys.readouterr().err
     assert "r1.json: frozen on usb has no per-episode outcomes" in err
     assert seeds.main([*map(str, paths), f"--out={tmp_path / 't.md'}", "--no-paired"]) == 0
+
+
+def test_the_offline_and_rollout_lambda_picks_are_tabled_per_seed_and_task(tmp_path):
+    """Issue "Tune without a robot", item 2: per seed and task, both picks and the evaluation success of each."""
+    a, b = _run(0, {"usb": 45}), _run(1, {"usb": 35})
+    a["tuning"] = {"usb": {"offline_lambda": 0.5, "offline_schedule": "constant", "rollout_lambda": 0.5,
+                           "same_as_rollout_pick": True, "validation_success_of_offline": 0.8}}
+    b["tuning"] = {"usb": {"offline_lambda": 2.0, "offline_schedule": "constant", "rollout_lambda": 0.5,
+                           "same_as_rollout_pick": False, "validation_success_of_offline": 0.6}}
+    b["methods"]["prefflow_offline"] = {"usb": {"success_rate": 30 / 50, "successes": 30, "episodes": 50}}
+    rows = seeds.combine([a, b], paired=False)["tuning_agreement"]
+    assert [(r["seed"], r["offline_lambda"], r["offline_success"], r["rollout_success"]) for r in rows] == [
+        (0, 0.5, 0.9, 0.9), (1, 2.0, 0.6, 0.7)]
+    text = "\n".join(seeds.tuning_markdown(rows))
+    assert "| 1 | usb | 0.5 | 70 | 2.0 (constant) | 60 | -10 |" in text
+    assert "Same λ in 1 of 2; mean Δ -5.0 pp over 2 task × seed cells." in text
+
+
+def test_the_report_plots_offline_score_against_validation_success(tmp_path):
+    from lerobot_prefflow.experiments.report import _plot_tuning_agreement
+
+    results = {"tuning": {"usb": {"offline_lambda": 1.0, "rollout_lambda": 0.5,
+                                  "validation_sweep": {"0.5": 0.7, "1.0": 0.6},
+                                  "offline_scores": [{"weight": w, "schedule": "constant", "gap_closed_mean": g}
+                                                     for w, g in ((0.0, 0.0), (0.5, 0.2), (1.0, 0.4))]}}}
+    path = tmp_path / "fig.png"
+    assert _plot_tuning_agreement(results, ["usb"], path) and path.stat().st_size > 1000
+    assert not _plot_tuning_agreement({"tuning": {"usb": None}}, ["usb"], tmp_path / "none.png")

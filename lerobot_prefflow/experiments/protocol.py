@@ -74,9 +74,17 @@ def tune_offline(bench: Benchmark, task: str, heldout, scorer, seed: int, lam: f
         bench_rows = None
     else:
         bench_rows = report("prefflow_offline", tuned)
+    # Every candidate's offline score (tuning.json, written by prefflow-tune), for the figure of offline score
+    # against validation success.
+    tuning = json.loads((tuned.path / "model" / "tuning.json").read_text())
+    scores = [{"weight": c["guidance"]["weight"], "schedule": c["schedule_name"],
+               "gap_closed_mean": c["gap_closed_mean"], "overshoot_mean": c["overshoot_mean"],
+               "anchor_move_mean": c.get("anchor_move_mean"), "feasible": c["feasible"]}
+              for c in tuning["candidates"]]
     return {"offline_lambda": offline, "offline_schedule": schedule, "rollout_lambda": lam,
             "validation_success_of_offline": sweep.get(offline), "validation_sweep": sweep,
-            "same_as_rollout_pick": bench_rows is None, "heldout_pairs": heldout.info.get("pairs")}
+            "same_as_rollout_pick": bench_rows is None, "heldout_pairs": heldout.info.get("pairs"),
+            "offline_scores": scores, "rule": tuning["rule"]["text"]}
 
 
 def run_task(bench: Benchmark, task: str, until: str, measure_latency_now: bool = True) -> dict:

@@ -88,6 +88,10 @@ def write_report(results: dict, out_md: Path, out_json: Path, figures_dir: Path,
     md += table([(METHOD_NAMES[m], r.get(m, {})) for m in rows], tasks, delta_vs=r.get("frozen", {}))
     md += ["", "Chosen λ per task: " + ", ".join(f"{t}: {results['chosen_lambda'].get(t)}" for t in tasks), ""]
     md += _tuning_agreement(results, tasks)
+    if _plot_tuning_agreement(results, tasks, figures_dir / "offline_vs_validation.png"):
+        md += ["Offline score (share of the held-out human − robot gap closed) against validation success, per λ; "
+               "the ringed points are the two picks:", "",
+               f"![offline score against validation success]({rel(figures_dir / 'offline_vs_validation.png')})", ""]
     md += _skipped_methods([m for m in ("interv_bc", "qgf") if not r.get(m)])
     md += _ablations(r, tasks, results) + _comparisons(r, tasks, results)
     md += ["## Intervention data quantity", "", f"![success vs takeover episodes]({rel(figures_dir / 'data_size.png')})",
@@ -205,6 +209,34 @@ def _plot_data_curve(results: dict, path: Path) -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
+
+
+def _plot_tuning_agreement(results: dict, tasks: list[str], path: Path) -> bool:
+    """Per task, each λ's offline score (prefflow-tune's gap closed on held-out takeovers) against its validation
+    success, the offline and the rollout pick ringed. False when no task was tuned offline (no figure)."""
+    tuning = {t: v for t, v in (results.get("tuning") or {}).items() if v and v.get("offline_scores")}
+    if not tuning:
+        return False
+    plt = _pyplot()
+    fig, axes = plt.subplots(1, len(tuning), figsize=(3.2 * len(tuning), 3.0), squeeze=False)
+    for ax, (task, v) in zip(axes[0], ((t, tuning[t]) for t in tasks if t in tuning)):
+        sweep = {float(k): rate for k, rate in v["validation_sweep"].items()}
+        points = [(c["gap_closed_mean"], 100 * sweep[c["weight"]], c["weight"]) for c in v["offline_scores"]
+                  if c["schedule"] == "constant" and c["weight"] in sweep]
+        ax.plot([x for x, _, _ in points], [y for _, y, _ in points], "o", color="tab:blue")
+        for x, y, lam in points:
+            ax.annotate(f"λ={lam:g}", (x, y), textcoords="offset points", xytext=(4, 4), fontsize=7)
+            for pick, colour in ((v["offline_lambda"], "tab:orange"), (v["rollout_lambda"], "tab:green")):
+                if lam == pick:
+                    ax.plot([x], [y], "o", ms=12, mfc="none", mec=colour)
+        ax.set(title=task, xlabel="held-out gap closed (offline)", ylabel="validation success %", ylim=(-5, 105))
+    axes[0][0].plot([], [], "o", ms=10, mfc="none", mec="tab:orange", label="offline pick")
+    axes[0][0].plot([], [], "o", ms=10, mfc="none", mec="tab:green", label="rollout pick")
+    axes[0][0].legend(fontsize=7, loc="best")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return True
 
 
 def _plot_grad_norms(results: dict, path: Path) -> None:

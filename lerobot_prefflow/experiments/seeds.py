@@ -89,10 +89,52 @@ def combine(runs: list[dict], paired: bool = True, sources: list[str] | None = N
     left_out = sorted({t for run in runs for t in run["tasks"]} - set(tasks))
     combined = {"seeds": [_seed(r) for r in runs], "tasks": tasks, "tasks_left_out": left_out, "methods": methods,
                 "chosen_lambda": {str(_seed(r)): r.get("chosen_lambda") for r in runs},
-                "data_curve": data_curve(runs, tasks)}
+                "data_curve": data_curve(runs, tasks), "tuning_agreement": tuning_agreement(runs, tasks)}
     if paired:
         combined["paired"] = paired_statistics(runs, list(methods), tasks, sources or [None] * len(runs))
     return combined
+
+
+def tuning_agreement(runs: list[dict], tasks: list[str]) -> list[dict]:
+    """Per seed and task: λ picked offline by prefflow-tune on held-out takeovers against λ picked by validation
+    rollouts, with each pick's evaluation success (issue "Tune without a robot"). Empty for runs without tuning."""
+    rows = []
+    for run in runs:
+        for task in tasks:
+            v = (run.get("tuning") or {}).get(task)
+            if not v:
+                continue
+            online = run["methods"].get("prefflow", {}).get(task) or {}
+            offline = online if v["same_as_rollout_pick"] else run["methods"].get("prefflow_offline", {}).get(task) or {}
+            rows.append({"seed": _seed(run), "task": task, "rollout_lambda": v["rollout_lambda"],
+                         "rollout_success": online.get("success_rate"), "offline_lambda": v["offline_lambda"],
+                         "offline_schedule": v["offline_schedule"], "offline_success": offline.get("success_rate"),
+                         "offline_validation_success": v.get("validation_success_of_offline"),
+                         "episodes": online.get("episodes")})
+    return rows
+
+
+def tuning_markdown(rows: list[dict]) -> list[str]:
+    if not rows:
+        return []
+    md = ["", "## λ without rollouts: the offline pick against the rollout pick", "",
+          "Evaluation success of PreferenceFlow at each pick (the same scorer, the same evaluation seeds); "
+          "Δ = offline − rollout, pp.", "",
+          "| seed | task | rollout λ | its success % | offline λ | its success % | Δ pp |", "|---|---|---|---|---|---|---|"]
+    pct = lambda x: "—" if x is None else f"{100 * x:.0f}"  # noqa: E731
+    deltas = []
+    for r in rows:
+        delta = None if r["offline_success"] is None or r["rollout_success"] is None else \
+            100 * (r["offline_success"] - r["rollout_success"])
+        deltas += [] if delta is None else [delta]
+        md.append(f"| {r['seed']} | {r['task']} | {r['rollout_lambda']} | {pct(r['rollout_success'])} | "
+                  f"{r['offline_lambda']} ({r['offline_schedule']}) | {pct(r['offline_success'])} | "
+                  f"{'—' if delta is None else f'{delta:+.0f}'} |")
+    if deltas:
+        same = sum(r["offline_lambda"] == r["rollout_lambda"] for r in rows)
+        md += ["", f"Same λ in {same} of {len(rows)}; mean Δ {sum(deltas) / len(deltas):+.1f} pp over "
+                   f"{len(deltas)} task × seed cells."]
+    return md
 
 
 def paired_statistics(runs: list[dict], methods: list[str], tasks: list[str], sources: list) -> dict:
@@ -156,6 +198,7 @@ def to_markdown(combined: dict, sources: list[str]) -> str:
            + " |", "|" + "---|" * (len(curve["sizes"]) + 1)]
     for seed, values in zip(seeds, curve["mean_success_per_seed"]):
         md.append(f"| seed {seed} | " + " | ".join("—" if v is None else f"{v:.1f}" for v in values) + " |")
+    md += tuning_markdown(combined.get("tuning_agreement") or [])
     md += ["", "## Chosen λ per seed", "", "| seed | " + " | ".join(tasks) + " |", "|" + "---|" * (len(tasks) + 1)]
     for seed, lams in combined["chosen_lambda"].items():
         md.append(f"| {seed} | " + " | ".join(str((lams or {}).get(t)) for t in tasks) + " |")
