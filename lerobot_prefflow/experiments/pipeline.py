@@ -140,24 +140,21 @@ class Benchmark:
         return self.workdir.joinpath(task, *(split for split, default in splits if split != default))
 
     # 1. ---------------------------------------------------------------------------------------------------
-    def demos(self, task: str, n_episodes: int | None = None, name: str = "demos",
-              seed_offset: int = 0) -> StageResult:
+    def demos(self, task: str, n_episodes: int | None = None, name: str = "demos", seed_offset: int = 0) -> StageResult:
         """Expert demos of `task`; `name` / `seed_offset` for another set (e.g. the held-out pairs' anchors)."""
         from lerobot_prefflow.sim.recording import record_demos
 
-        p = self.preset
-        n = n_episodes or p.demos
+        p, n = self.preset, n_episodes or self.preset.demos
         inputs = {"task": task, "demos": n, "image_size": p.image_size, "episode_length": p.episode_length,
                   "sim_version": SIM_VERSION}
         if p.demo_split != "demo":  # the key a `demo` run has always had, so its demos (and bases) stay cached
             inputs["split"] = p.demo_split
-        if seed_offset:
-            inputs["seed_offset"] = seed_offset
+        inputs.update({"seed_offset": seed_offset} if seed_offset else {})
 
         def build(tmp: Path) -> dict:
             summary = record_demos(task, n, tmp / "dataset", repo_id=f"local/{name}_{task}", split=p.demo_split,
-                                   seed_offset=seed_offset, image_size=p.image_size,
-                                   episode_length=p.episode_length, progress=False)
+                                   seed_offset=seed_offset, image_size=p.image_size, episode_length=p.episode_length,
+                                   progress=False)
             return {k: v for k, v in summary.items() if k in ("episodes", "mean_length", "failed_seeds")}
 
         return self._stage(f"{name}:{task}", self._task_dir(task, deployed=False) / name, inputs, build)
@@ -247,8 +244,7 @@ class Benchmark:
 
         def build(tmp: Path) -> dict:
             out = tmp / "dataset"
-            # The recordings' own repo ids (each stage records as `local/<stage folder>_<task>`): prefflow-tune
-            # tells held-out episodes from training ones by (repo id, episode).
+            # Each recording's own repo id (`local/<stage folder>_<task>`): prefflow-tune tells episodes apart by it.
             _run([str(BIN / "prefflow-pairs"), f"--takeovers.repo_id=local/{takeovers.path.name}_{task}",
                   f"--takeovers.root={takeovers.path / 'dataset'}", f"--demos.repo_id=local/{demos.path.name}_{task}",
                   f"--demos.root={demos.path / 'dataset'}", f"--policy.path={base.path / 'model'}",

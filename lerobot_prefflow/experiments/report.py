@@ -5,9 +5,11 @@ from __future__ import annotations
 import json
 import os
 import platform
+import subprocess
 from pathlib import Path
 
 from ..extras import require_extra
+from ..package_data import PACKAGE_ROOT
 from .stats import wilson_interval
 
 METHOD_NAMES = {
@@ -169,10 +171,6 @@ def _tuning_agreement(results: dict, tasks: list[str]) -> list[str]:
 def code_version(exclude: tuple[str, ...] = ()) -> dict:
     """The repository's commit and whether its package tree had changes (`exclude`: paths under the package that do
     not count); None outside a git checkout. Results name it so a table can be traced to the code that made it."""
-    import subprocess
-
-    from lerobot_prefflow.package_data import PACKAGE_ROOT
-
     def git(*args: str) -> str | None:
         proc = subprocess.run(["git", "-C", str(PACKAGE_ROOT), *args], capture_output=True, text=True)
         return proc.stdout.strip() if proc.returncode == 0 else None
