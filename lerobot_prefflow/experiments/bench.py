@@ -19,9 +19,10 @@ from .console import Console, output_to
 from .parallel import build_tasks_in_parallel, exit_on_signal
 from .presets import Preset
 from .protocol import run_task
-from .report import machine_description, write_report
+from .report import code_version, machine_description, write_report
 from .simulators import benchmark_class
 from .stages import STAGE_FILE
+from .stats import wilson_interval
 
 STAGES = ("demos", "base", "takeovers", "pairs", "scorers", "baselines", "evaluations", "report")
 logger = logging.getLogger("prefflow-bench")
@@ -60,7 +61,8 @@ def aggregate(preset: Preset, per_task: dict[str, dict]) -> dict:
                 grad.setdefault(key, {})[task] = norms
     first = per_task[tasks[0]]
     return {
-        "preset": preset.to_dict(), "tasks": tasks, "machine": machine_description(), "methods": methods,
+        "preset": preset.to_dict(), "tasks": tasks, "machine": machine_description(), "code": code_version(),
+        "methods": methods,
         "chosen_lambda": {t: per_task[t].get("chosen_lambda") for t in tasks},
         "adjusted_lambda": {t: per_task[t].get("adjusted_lambda") for t in tasks},
         "validation_sweeps": {t: per_task[t].get("validation_sweep") for t in tasks},
@@ -124,7 +126,7 @@ def run_benchmark(preset: Preset, workdir: Path, docs: Path, *, stage: str = "re
             console.finish()
     finally:  # an interrupted invocation is recorded too, so that the wall clock of a resumed run adds up
         invocations = record_invocation(workdir, {
-            "command": command,
+            "command": command, **code_version(),
             "started": time.strftime("%Y-%m-%dT%H:%M:%S", time.gmtime(started)), "jobs": jobs,
             "wall_seconds": round(time.time() - started, 1),
             "stages_built": stages_built_since(workdir, preset.tasks, started),
@@ -156,8 +158,6 @@ TABLE_I = {"frozen": "Frozen base", "constant": "Constant correction", "shuffled
 
 def summary_lines(results: dict) -> list[str]:
     """Table I as the terminal shows it at the end of a run: success and 95 % Wilson interval per task and method."""
-    from .stats import wilson_interval
-
     tasks, methods = results["tasks"], results["methods"]
     lines = [f"  {'method':<26}" + "".join(f"{t:>22}" for t in tasks)]
     for key, label in TABLE_I.items():

@@ -24,6 +24,7 @@ from dataclasses import asdict
 from pathlib import Path
 
 from lerobot_prefflow.package_data import config_file
+from lerobot_prefflow.policies.prefflow.configuration_prefflow import PrefflowConfig
 from lerobot_prefflow.sim import SIM_VERSION
 
 from .console import Console, output_to
@@ -35,6 +36,7 @@ from .stage_files import (  # noqa: F401  (re-exported: the benchmark's scripts 
     episodes_for_data_size,
     mean_grad_norm_per_flow_step,
     pair_episode_table,
+    qgf_config,
     write_deployed_checkpoint,
 )
 from .stages import StageResult, run_stage
@@ -140,21 +142,23 @@ class Benchmark:
         return self.workdir.joinpath(task, *(split for split, default in splits if split != default))
 
     # 1. ---------------------------------------------------------------------------------------------------
-    def demos(self, task: str) -> StageResult:
+    def demos(self, task: str, n_episodes: int | None = None, name: str = "demos", seed_offset: int = 0) -> StageResult:
+        """Expert demos of `task`; `name` / `seed_offset` for another set (e.g. the held-out pairs' anchors)."""
         from lerobot_prefflow.sim.recording import record_demos
 
-        p = self.preset
-        inputs = {"task": task, "demos": p.demos, "image_size": p.image_size, "episode_length": p.episode_length,
+        p, n = self.preset, n_episodes or self.preset.demos
+        inputs = {"task": task, "demos": n, "image_size": p.image_size, "episode_length": p.episode_length,
                   "sim_version": SIM_VERSION}
-        if p.demo_split != "demo":  # the key a `demo` run has always had, so its demos (and bases) stay cached
-            inputs["split"] = p.demo_split
+        # Only settings off their defaults join the key, so a `demo` run's demos (and bases) keep their cached key.
+        inputs |= {k: v for k, v in (("split", p.demo_split), ("seed_offset", seed_offset)) if v not in ("demo", 0)}
 
         def build(tmp: Path) -> dict:
-            summary = record_demos(task, p.demos, tmp / "dataset", repo_id=f"local/demos_{task}",
-                                   split=p.demo_split, image_size=p.image_size, episode_length=p.episode_length, progress=False)
+            summary = record_demos(task, n, tmp / "dataset", repo_id=f"local/{name}_{task}", split=p.demo_split,
+                                   seed_offset=seed_offset, image_size=p.image_size, episode_length=p.episode_length,
+                                   progress=False)
             return {k: v for k, v in summary.items() if k in ("episodes", "mean_length", "failed_seeds")}
 
-        return self._stage(f"demos:{task}", self._task_dir(task, deployed=False) / "demos", inputs, build)
+        return self._stage(f"{name}:{task}", self._task_dir(task, deployed=False) / name, inputs, build)
 
     # 2. ---------------------------------------------------------------------------------------------------
     def base(self, task: str, demos: StageResult) -> StageResult:
@@ -241,8 +245,9 @@ class Benchmark:
 
         def build(tmp: Path) -> dict:
             out = tmp / "dataset"
-            _run([str(BIN / "prefflow-pairs"), f"--takeovers.repo_id=local/takeovers_{task}",
-                  f"--takeovers.root={takeovers.path / 'dataset'}", f"--demos.repo_id=local/demos_{task}",
+            # Each recording's own repo id (`local/<stage folder>_<task>`): prefflow-tune tells episodes apart by it.
+            _run([str(BIN / "prefflow-pairs"), f"--takeovers.repo_id=local/{takeovers.path.name}_{task}",
+                  f"--takeovers.root={takeovers.path / 'dataset'}", f"--demos.repo_id=local/{demos.path.name}_{task}",
                   f"--demos.root={demos.path / 'dataset'}", f"--policy.path={base.path / 'model'}",
                   f"--output.repo_id=local/{name}_{task}", f"--output.root={out}"], tmp / "pairs.log")
             return _pairs_counts(out)
@@ -416,11 +421,11 @@ class Benchmark:
                   "seed": seed, "config": _file_hash(SCORER_CONFIG)}
 
         def build(tmp: Path) -> dict:
-            sources = [(demos.path / "dataset", 1.0, None)]
-            sources += [(wave.path / "dataset", 0.0, failed) for wave, failed in kept if failed]
+            sources = [(demos.path / "dataset", 1.0, None), *((w.path / "dataset", 0.0, f) for w, f in kept if f)]
             info = outcome_dataset(sources, tmp / "dataset", scored_steps=10)
-            args = [f"--config_path={SCORER_CONFIG}", f"--policy.base_path={(base.path / 'model').resolve()}",
-                    f"--policy.feature_cache_dir={self.workdir.resolve() / 'feature_cache'}", "--policy.objective=outcome"]
+            args = [f"--config_path={qgf_config(SCORER_CONFIG, tmp / 'qgf_config.json')}",
+                    f"--policy.base_path={(base.path / 'model').resolve()}",
+                    f"--policy.feature_cache_dir={self.workdir.resolve() / 'feature_cache'}"]
             ckpt = lerobot_train(tmp, tmp / "dataset", p.scorer_steps, p.scorer_batch, args, seed, "train_qgf",
                                  threads=SCORER_THREADS)
             (tmp / "model").symlink_to(ckpt.relative_to(tmp))
@@ -461,7 +466,7 @@ class Benchmark:
                 adapter = LeRobotPolicyAdapter(model.path / checkpoint, env_config_for(task, p.deploy_split,
                                                                                      p.image_size, p.episode_length),
                                                overrides=config_overrides, wrap=wrap)
-                guided = adapter.policy.record_guidance_stats() if adapter.policy.name == "prefflow" else []
+                guided = adapter.policy.record_guidance_stats() if isinstance(adapter.policy.config, PrefflowConfig) else []
                 start = time.time()
                 result = evaluate_batched(adapter, task, episode_seeds(purpose, n_episodes), envs)
                 result["wall_s"] = round(time.time() - start, 1)
