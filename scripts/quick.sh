@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Set up the environment (cached venv, see setup_env.sh) and run the quick simulated experiment (~10 min on 2 CPU
 # cores): the shipped, trained pi05_small USB base (lerobot_prefflow/shipped_bases/usb, fingerprint-checked) →
-# anchor demos → scripted takeovers → pairs → scorer (lerobot-train) → λ on validation seeds → the frozen base and
+# anchor demos → scripted takeovers on the multi-cell gap (deploy_cells) → pairs → scorer (lerobot-train) → λ and
+# the constant's scale on validation seeds → the frozen base, the constant correction, the shuffled context and
 # PreferenceFlow on 50 evaluation trials each → outputs/bench/quick/docs/results.md. Extra arguments go to
 # prefflow-bench (e.g. --preset=paper, or --set eval_episodes=100).
 set -euo pipefail

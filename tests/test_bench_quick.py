@@ -38,8 +38,9 @@ def quick_run(tmp_path_factory) -> Path:
     return out
 
 
-def test_the_console_is_short_and_ends_with_both_methods_and_their_intervals(quick_run):
-    """A line per stage kind, no library or encoder output (that is in the logs), then the two rows of Table I."""
+def test_the_console_is_short_and_ends_with_the_methods_and_their_intervals(quick_run):
+    """A line per stage kind, no library or encoder output (that is in the logs), then Table I's four rows: the
+    frozen base, both controls and PreferenceFlow."""
     lines = (quick_run / "console.txt").read_text().split("\n")
     assert len(lines) < 60, "\n".join(lines)
     text = "\n".join(lines)
@@ -47,9 +48,9 @@ def test_the_console_is_short_and_ends_with_both_methods_and_their_intervals(qui
         assert noise not in text, noise
     kinds = [line.split()[1] for line in lines if line.startswith("  usb")]
     assert kinds == ["demos", "base", "takeovers", "pairs", "scorers", "evaluations"], text
-    frozen = next(line for line in lines if line.strip().startswith("Frozen base"))
-    guided = next(line for line in lines if line.strip().startswith("PreferenceFlow "))
-    for row in (frozen, guided):  # k/n [lo, hi] %: the 95 % Wilson interval of each
+    rows = [next(line for line in lines if line.strip().startswith(name))
+            for name in ("Frozen base", "Constant correction", "Shuffled context", "PreferenceFlow ")]
+    for row in rows:  # k/n [lo, hi] %: the 95 % Wilson interval of each
         assert "/4 [" in row and row.endswith("] %"), row
     assert not any(line.strip().startswith(("Intervention BC", "QGF")) for line in lines)
     assert any(line.startswith("report:") and line.endswith("results.md") for line in lines)
@@ -60,7 +61,7 @@ def test_the_console_is_short_and_ends_with_both_methods_and_their_intervals(qui
 def test_the_base_is_the_shipped_one_and_the_later_stages_ran(quick_run):
     from lerobot_prefflow.experiments.shipped_base import fingerprint, provenance, shipped_base_dir
 
-    task = quick_run / "usb"
+    task, deployed_dir = quick_run / "usb", quick_run / "usb" / "deploy_cells"  # deployment stages by split
     base = json.loads((task / "base" / "stage.json").read_text())
     shipped = provenance("usb")
     assert base["inputs"] == {"shipped_base": "usb", "sha256": shipped["sha256"]}
@@ -71,15 +72,17 @@ def test_the_base_is_the_shipped_one_and_the_later_stages_ran(quick_run):
     deployed = task / "deployed_base" / "model"  # every method samples with pi05's 10 flow steps
     assert json.loads((deployed / "config.json").read_text())["num_inference_steps"] == 10
     assert (deployed / "model.safetensors").resolve() == (task / "base" / "model" / "model.safetensors").resolve()
-    takeovers = json.loads((task / "takeovers" / "stage.json").read_text())["info"]
+    takeovers = json.loads((deployed_dir / "takeovers" / "stage.json").read_text())["info"]
     assert takeovers["episodes"] == 4
-    pairs = json.loads((task / "pairs" / "stage.json").read_text())["info"]
+    pairs = json.loads((deployed_dir / "pairs" / "stage.json").read_text())["info"]
     assert pairs["pairs"] > 0 and pairs["anchors"] > 0
-    assert {p.name for p in (task / "scorers").iterdir() if (p / "stage.json").is_file()} == {"full_s0"}
-    scorer_cfg = json.loads((task / "scorers" / "full_s0" / "model" / "config.json").read_text())
+    # One scorer, on the feature source the preset names (no ranking, no default-source scorer beside it).
+    assert {p.name for p in (deployed_dir / "scorers").iterdir() if (p / "stage.json").is_file()} == {"prefix_both_s0"}
+    scorer_cfg = json.loads((deployed_dir / "scorers" / "prefix_both_s0" / "model" / "config.json").read_text())
+    assert scorer_cfg["feature_source"] == "prefix_both"
     assert Path(scorer_cfg["base_path"]).resolve() == deployed.resolve()
-    assert not (task / "baselines").exists()
-    frozen = json.loads((task / "evals" / "frozen_evaluation_default" / "result.json").read_text())
+    assert not (deployed_dir / "baselines").exists()
+    frozen = json.loads((deployed_dir / "evals" / "frozen_evaluation_default" / "result.json").read_text())
     assert len(frozen["seeds"]) == 4 and all(s >= 300_000 for s in frozen["seeds"])  # evaluation seeds
 
 
@@ -88,8 +91,8 @@ def test_the_report_has_both_intervals_and_names_the_shipped_base(quick_run):
 
     docs = quick_run / "docs"
     results = json.loads((docs / "results.json").read_text())
-    assert set(results["methods"]) == {"frozen", "prefflow"}
-    for method in ("frozen", "prefflow"):
+    assert set(results["methods"]) == {"frozen", "constant", "shuffled_context", "prefflow"}
+    for method in results["methods"]:
         entry = results["methods"][method]["usb"]
         assert entry["episodes"] == 4 and 0 <= entry["successes"] <= 4
     lam = results["chosen_lambda"]["usb"]

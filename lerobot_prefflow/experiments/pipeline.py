@@ -166,8 +166,8 @@ class Benchmark:
         if p.shipped_base:  # the package's trained base (shipped_base.py), not one trained on this run's demos
             from .shipped_base import install_shipped_base, shipped_base_inputs
 
-            return self._stage(f"base:{task}", self._task_dir(task) / "base", shipped_base_inputs(task),
-                               lambda tmp: install_shipped_base(task, tmp / "model"))
+            return self._stage(f"base:{task}", self._task_dir(task, deployed=False) / "base",
+                               shipped_base_inputs(task), lambda tmp: install_shipped_base(task, tmp / "model"))
         inputs = {"demos": demos.key, "steps": p.base_steps, "batch": p.base_batch, "seed": p.training_seeds[0],
                   "config": _file_hash(self.base_config)}
 

@@ -89,14 +89,18 @@ class Preset:
 
 
 PRESETS: dict[str, Preset] = {
-    # The frozen base against PreferenceFlow on USB in about 10 minutes on 2 CPU cores. The base is the `main`
-    # preset's (50 demos, 1,500 steps), shipped in the package (shipped_base.py), so the run starts at the
-    # takeovers; every later stage has the `main` preset's sizes, without its Intervention BC and QGF baselines.
+    # The frozen base against PreferenceFlow on USB in about 10 minutes on 2 CPU cores, on the multi-cell gap
+    # (`deploy_cells`) that a constant cannot close, with Table IV's two controls (the constant correction and the
+    # shuffled context) beside it. The base is the `main` preset's (50 demos, 1,500 steps), shipped in the package
+    # (shipped_base.py), so the run starts at the takeovers; every later stage has the `main` preset's sizes,
+    # without its Intervention BC and QGF baselines. The scorer reads `prefix_both` (input embeddings and hidden
+    # states), the source the table1 run's offline ranking on held-out takeovers chose (docs/table1_protocol.md).
     "quick": Preset(
         name="quick", tasks=("usb",), demos=50, base_steps=1500, base_batch=32, takeover_episodes=50,
         failed_rollouts=0, scorer_steps=600, scorer_batch=32, bc_steps=0, val_episodes=10, eval_episodes=50,
         guidance_grid=(0.25, 0.5, 1.0, 2.0, 4.0), data_sizes=(0, 50), latency_repeats=10, ablations=False,
-        baselines=False, shipped_base=True, expected_minutes=6,  # docs/quick: 5.7 min from a fresh clone, idle (8.9 beside other jobs)
+        baselines=False, shipped_base=True, deploy_split="deploy_cells", controls=True,
+        feature_sources=("prefix_both",), expected_minutes=8,
     ),
     # The paper's protocol (50 demos, 50 takeover episodes, 50 trials per task and method). On 2 CPU cores, with
     # two tasks built at a time, seed 2 ran from nothing in 105 min (docs/results.md §0d), before QGF's rollouts

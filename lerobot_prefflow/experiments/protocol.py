@@ -113,8 +113,16 @@ def run_task(bench: Benchmark, task: str, until: str, measure_latency_now: bool 
     if until == "pairs":
         return out
     variants = ABLATION_VARIANTS if p.ablations else ("full",)
+    # One feature source named (chosen beforehand, e.g. by another run's offline ranking): it is PreferenceFlow's
+    # scorer, and nothing is ranked. With the ablations, "full" stays the default source they are ablations of.
+    fixed = SOURCE_VARIANTS[p.feature_sources[0]] if len(p.feature_sources) == 1 and not p.ablations else None
+    if fixed:
+        variants = (fixed,)
     variants += tuple(SOURCE_VARIANTS[fs] for fs in p.feature_sources if SOURCE_VARIANTS[fs] not in variants)
     scorers = {v: bench.scorer(task, base, pairs, v, seed) for v in variants}
+    if fixed:
+        scorers["full"] = scorers[fixed]
+        out["feature_source"] = p.feature_sources[0]
     heldout = None
     if p.tune_episodes:  # held-out takeovers (their own seeds): pairs no scorer trains on
         tune_takeovers = bench.takeovers(task, base, n_episodes=p.tune_episodes, name="takeovers_tune",
@@ -130,7 +138,8 @@ def run_task(bench: Benchmark, task: str, until: str, measure_latency_now: bool 
         out["feature_ranking"] = ranked.info
         scorers["default_source"], scorers["full"] = scorers["full"], scorers[ranked.info["best"]]
     if p.cross_state_row:  # the extension, on the chosen feature source
-        source = (SCORER_VARIANTS[out["feature_ranking"]["best"]] if "feature_ranking" in out else {})
+        best = out["feature_ranking"]["best"] if "feature_ranking" in out else fixed
+        source = SCORER_VARIANTS[best] if best else {}
         scorers["cross_state"] = bench.scorer(task, base, pairs, "cross_state", seed,
                                               overrides={**source, **SCORER_VARIANTS["cross_state"]},
                                               label="cross_state")
