@@ -148,3 +148,23 @@ def test_shipping_with_no_build_reads_finished_stages_only(tmp_path):
     assert sorted(p.name for p in (tmp_path / "usb").iterdir()) == ["base.partial"] and not (tmp_path / "out").exists()
     with pytest.raises(ValueError, match="--preset=quick loads a shipped base"):
         main(["--preset=quick", f"--workdir={tmp_path}", f"--root={tmp_path / 'out'}"])
+
+
+def test_the_model_card_shows_the_runs_results_as_a_small_table(quick_run, tmp_path):
+    """`prefflow-push --results <prefflow-bench results.json>`: one row per method and task with successes and
+    the Wilson interval, not the results file's raw dicts."""
+    results = json.loads((quick_run / "docs" / "results.json").read_text())
+    scorer = quick_run / "usb" / "deploy_cells" / "scorers" / "prefix_both_s0" / "model"
+    out = tmp_path / "card"
+    proc = subprocess.run([str(BIN / "prefflow-push"), str(scorer), "--repo_id=alice/scorer", "--no_metrics",
+                           f"--results={quick_run / 'docs' / 'results.json'}", f"--dry_run={out}"],
+                          env=bench_env(tmp_path), capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    card = (out / "README.md").read_text()
+    assert "| method | task | successes | 95 % interval |" in card
+    for method, name in (("frozen", "Frozen pi05_small"), ("prefflow", "PreferenceFlow"),
+                         ("constant", "Constant correction (control)")):
+        k = results["methods"][method]["usb"]["successes"]
+        assert f"| {name} | usb | {k}/4 | [" in card, card
+    assert "`prefflow-bench --preset=quick`" in card and "split `deploy_cells`" in card
+    assert "{'" not in card.split("## Results")[1]  # no raw Python dicts

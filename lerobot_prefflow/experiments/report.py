@@ -23,6 +23,31 @@ TABLE_I_ROWS = ("frozen", "constant", "shuffled_context", "posthoc", "rerank5", 
                 "prefflow", "prefflow_offline", "prefflow_cross")
 
 
+def card_results(results: dict) -> dict:
+    """A prefflow-bench results.json as the model card's results table: one row per method and task with its
+    successes and 95 % Wilson interval, and a line saying what was run (`prefflow-push --results`)."""
+    preset, code = results.get("preset") or {}, results.get("code") or {}
+    rows = []
+    for method in (*TABLE_I_ROWS, *(m for m in results["methods"] if m not in TABLE_I_ROWS)):
+        for task, res in (results["methods"].get(method) or {}).items():
+            if not res or "successes" not in res:
+                continue
+            lo, hi = wilson_interval(res["successes"], res["episodes"])
+            rows.append({"method": METHOD_NAMES.get(method, method).strip("*"), "task": task,
+                         "successes": f"{res['successes']}/{res['episodes']}",
+                         "95 % interval": f"[{100 * lo:.0f}, {100 * hi:.0f}] %"})
+    description = (f"Simulated insertion (`prefflow-bench --preset={preset.get('name')}`): "
+                   f"{preset.get('flow_steps')} flow steps, split `{preset.get('deploy_split')}`, "
+                   f"{preset.get('eval_episodes')} trials per task and method on `{preset.get('eval_seeds')}` seeds, "
+                   f"training seeds {preset.get('training_seeds')}"
+                   + (f", code {code['git_commit'][:10]}" if code.get("git_commit") else "") + ".")
+    return {"description": description, "columns": ["method", "task", "successes", "95 % interval"], "rows": rows}
+
+
+def is_bench_results(results) -> bool:
+    return isinstance(results, dict) and "methods" in results and "tasks" in results and "preset" in results
+
+
 def cell(result: dict | None) -> str:
     if result is None:
         return "—"

@@ -10,6 +10,7 @@ import sys
 from pathlib import Path
 
 from ..atomic import partial_sibling, remove_stale_partials, replace_folder
+from ..experiments.report import card_results, is_bench_results
 from ..hub.card_metrics import DEFAULT_METRIC_FRAMES
 
 
@@ -17,6 +18,19 @@ def _parse_episodes(text: str | None) -> list[int] | None:
     if not text:
         return None
     return [int(x) for x in text.replace("[", "").replace("]", "").split(",") if x.strip()]
+
+
+def _results(path: str | None):
+    """`--results`: a prefflow-bench results.json becomes the card's small table (method, task, successes,
+    interval); any other JSON is shown as it is (hub/card.py, normalise_results)."""
+    if path is None:
+        return None
+    try:
+        results = json.loads(Path(path).read_text())
+    except (OSError, ValueError) as err:
+        raise SystemExit(f"prefflow-push: --results {path}: {err}; give a JSON file, e.g. a prefflow-bench "
+                         "results.json") from err
+    return card_results(results) if is_bench_results(results) else results
 
 
 def stage_dry_run(target: Path, stage) -> Path:
@@ -73,7 +87,7 @@ def main(argv: list[str] | None = None) -> None:
     from ..policies.prefflow.publishing import publish_checkpoint, stage_checkpoint
 
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(message)s")
-    stage_kwargs = dict(base_path=args.base_path, base_revision=args.base_revision, results=args.results,
+    stage_kwargs = dict(base_path=args.base_path, base_revision=args.base_revision, results=_results(args.results),
                         compute_metrics=not args.no_metrics, pairs_repo_id=args.pairs_repo_id,
                         pairs_root=args.pairs_root, pairs_episodes=_parse_episodes(args.pairs_episodes),
                         max_frames=args.max_frames)
