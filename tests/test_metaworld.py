@@ -105,6 +105,7 @@ def test_the_extra_installs_what_the_errors_name():
     extras = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["optional-dependencies"]
     assert f"metaworld=={mw.METAWORLD_VERSION}" in extras["metaworld"]
     assert mw.MUJOCO_PIN.replace(" ", "") in extras["metaworld"]
+    assert "lerobot_policy_prefflow[bench]" in extras["metaworld"]  # one install runs the preset and its report
 
 
 def test_setup_env_refuses_unknown_extras(tmp_path):
