@@ -25,7 +25,8 @@ from lerobot_prefflow import metaworld as mw
 from lerobot_prefflow.package_data import config_file
 
 from .controls import CONTROL_KEYS
-from .pipeline import BIN, Benchmark, _run
+from .pipeline import Benchmark, override_tag
+from .runner import BIN, run_script
 from .stages import StageResult
 
 BASE_CONFIG = config_file("metaworld/base_pi05_small.json")
@@ -135,22 +136,20 @@ class MetaworldBenchmark(Benchmark):
                  overrides: dict | None = None, checkpoint: str = "model") -> StageResult:
         from lerobot_prefflow.sim.seeds import episode_seeds
 
-        from .pipeline import _tag
-
         p = self.preset
         overrides = overrides or {}
         batch_size = max(1, min(p.eval_batch_size, n_episodes))
         seeds = episode_seeds(purpose, n_episodes)
         inputs = {"model": model.key, "checkpoint": checkpoint, "purpose": purpose, "episodes": n_episodes,
                   "overrides": overrides, "batch_size": batch_size, **env_fingerprint(p)}
-        tag = "_".join(f"{k}{_tag(v)}" for k, v in sorted(overrides.items())) or "default"
+        tag = "_".join(f"{k}{override_tag(v)}" for k, v in sorted(overrides.items())) or "default"
         tag += "" if checkpoint == "model" else f"_{checkpoint}"
 
         def build(tmp: Path) -> dict:
             cmd = lerobot_eval_command(model.path / checkpoint, task, p, seeds[0], n_episodes, batch_size,
                                        tmp / "eval", overrides)
             start = time.time()
-            _run(cmd, tmp / "eval.log")
+            run_script(cmd, tmp / "eval.log")
             result = {**read_eval_info(tmp / "eval" / "eval_info.json"), "task": task, "purpose": purpose,
                       "batch_size": batch_size, "wall_s": round(time.time() - start, 1), "command": cmd[1:]}
             if result["seeds"] != seeds:

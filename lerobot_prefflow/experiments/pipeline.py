@@ -13,11 +13,8 @@ import hashlib
 import json
 import logging
 import math
-import os
 import re
 import shutil
-import subprocess
-import sys
 import time
 from collections.abc import Callable
 from dataclasses import asdict
@@ -29,6 +26,7 @@ from lerobot_prefflow.sim import SIM_VERSION
 
 from .console import Console, output_to
 from .presets import Preset
+from .runner import BIN, SCORER_THREADS, lerobot_train, run_script  # noqa: F401  (SCORER_THREADS re-exported)
 from .stage_files import (  # noqa: F401  (re-exported: the benchmark's scripts and tests import them from here)
     _last_metrics,
     _pairs_counts,
@@ -42,7 +40,6 @@ from .stage_files import (  # noqa: F401  (re-exported: the benchmark's scripts 
 from .stages import StageResult, run_stage
 
 logger = logging.getLogger(__name__)
-BIN = Path(sys.executable).parent
 BASE_CONFIG = config_file("sim/base_pi05_small.json")
 SCORER_CONFIG = config_file("sim/scorer_prefflow.json")
 # QGF's failed base rollouts come from the takeovers seed range, above the takeover episodes' own seeds; at most
@@ -68,42 +65,6 @@ SCORER_VARIANTS: dict[str, dict] = {
     # an extension of the paper's objective: another takeover episode's human chunk as a negative at each state
     "cross_state": {"lambda_cross_state": 1.0},
 }
-
-
-def _env() -> dict:
-    return dict(os.environ, HF_HUB_OFFLINE=os.environ.get("HF_HUB_OFFLINE", "1"), WANDB_MODE="disabled",
-                MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"), LP_NUM_THREADS=os.environ.get("LP_NUM_THREADS", "0"))
-
-
-def _run(cmd: list[str], log_file: Path, extra_env: dict | None = None) -> None:
-    """Run a console script, its output in `log_file`; on failure show the end of the log."""
-    log_file.parent.mkdir(parents=True, exist_ok=True)
-    with open(log_file, "w") as log:
-        proc = subprocess.run(cmd, stdout=log, stderr=subprocess.STDOUT, env={**_env(), **(extra_env or {})},
-                              cwd=log_file.parent)
-    if proc.returncode != 0:
-        tail = log_file.read_text()[-4000:]
-        raise RuntimeError(f"`{' '.join(cmd[:3])} …` failed (exit {proc.returncode}); see {log_file}:\n{tail}")
-
-
-# The scorer (and the QGF critic) train on one thread. Two one-thread trainings side by side finish in 38.0 s
-# against 58.3 s for two two-thread ones in turn (300 steps, benchmarks/parallel_scorers.py), and with a second
-# thread a step took 20x longer whenever another job held a core (OpenMP threads waiting on each other: the update
-# took 1.36 s against 0.07 s).
-SCORER_THREADS = 1
-
-
-def lerobot_train(out: Path, dataset_root: Path, steps: int, batch: int, policy_args: list[str], seed: int,
-                  log_name: str, threads: int | None = None, save_every: int | None = None) -> Path:
-    """lerobot-train into `out/train`; returns the final `pretrained_model` folder. `threads`: torch's CPU threads;
-    `save_every`: also keep the checkpoints of every multiple of it (`train/checkpoints/<step:06d>`)."""
-    cmd = [str(BIN / "lerobot-train"), *policy_args, f"--dataset.repo_id=local/{dataset_root.name}",
-           f"--dataset.root={dataset_root}", f"--output_dir={out / 'train'}", f"--steps={steps}",
-           f"--save_freq={save_every or steps}", f"--batch_size={batch}", f"--seed={seed}", "--policy.device=cpu",
-           "--policy.push_to_hub=false", "--trackio.enable=false", "--num_workers=0", f"--log_freq={max(1, steps // 20)}"]
-    _run(cmd, out / f"{log_name}.log",
-         {"OMP_NUM_THREADS": str(threads), "MKL_NUM_THREADS": str(threads)} if threads else None)
-    return out / "train" / "checkpoints" / "last" / "pretrained_model"
 
 
 class Benchmark:
@@ -246,7 +207,7 @@ class Benchmark:
         def build(tmp: Path) -> dict:
             out = tmp / "dataset"
             # Each recording's own repo id (`local/<stage folder>_<task>`): prefflow-tune tells episodes apart by it.
-            _run([str(BIN / "prefflow-pairs"), f"--takeovers.repo_id=local/{takeovers.path.name}_{task}",
+            run_script([str(BIN / "prefflow-pairs"), f"--takeovers.repo_id=local/{takeovers.path.name}_{task}",
                   f"--takeovers.root={takeovers.path / 'dataset'}", f"--demos.repo_id=local/{demos.path.name}_{task}",
                   f"--demos.root={demos.path / 'dataset'}", f"--policy.path={base.path / 'model'}",
                   f"--output.repo_id=local/{name}_{task}", f"--output.root={out}"], tmp / "pairs.log")
@@ -262,7 +223,7 @@ class Benchmark:
 
         def build(tmp: Path) -> dict:
             by_path = {str((r.path / "model").resolve()): v for v, r in scorers.items()}
-            _run([str(BIN / "prefflow-tune"), *(f"--policy.path={path}" for path in by_path), "--rank_features",
+            run_script([str(BIN / "prefflow-tune"), *(f"--policy.path={path}" for path in by_path), "--rank_features",
                   f"--holdout.root={heldout.path / 'dataset'}", "--progress=false", "--policy.device=cpu",
                   f"--save={tmp / 'tune.json'}"], tmp / "rank.log")
             ranked = json.loads((tmp / "tune.json").read_text())["ranking"]
@@ -286,7 +247,7 @@ class Benchmark:
         def build(tmp: Path) -> dict:
             model = tmp / "model"
             shutil.copytree((scorer.path / "model").resolve(), model)
-            _run([str(BIN / "prefflow-tune"), f"--policy.path={model}", f"--holdout.root={heldout.path / 'dataset'}",
+            run_script([str(BIN / "prefflow-tune"), f"--policy.path={model}", f"--holdout.root={heldout.path / 'dataset'}",
                   f"--lambdas={lambdas}", f"--schedules={','.join(schedules)}", "--write", "--progress=false",
                   "--policy.device=cpu"], tmp / "tune.log")
             record = json.loads((model / "tuning.json").read_text())
@@ -456,7 +417,7 @@ class Benchmark:
                   "overrides": overrides, "episode_length": p.episode_length, "batch_size": batch_size}
         if checkpoint != "model":
             inputs["checkpoint"] = checkpoint
-        tag = "_".join(f"{k}{_tag(v)}" for k, v in sorted(overrides.items())) or "default"
+        tag = "_".join(f"{k}{override_tag(v)}" for k, v in sorted(overrides.items())) or "default"
         tag += "" if checkpoint == "model" else f"_{checkpoint}"
 
         def build(tmp: Path) -> dict:
@@ -482,7 +443,7 @@ class Benchmark:
                            inputs, build)
 
 
-def _tag(value) -> str:
+def override_tag(value) -> str:
     """An override in a folder name: a list (the constant correction's offset) as a short hash, no spaces."""
     return hashlib.sha256(json.dumps(value).encode()).hexdigest()[:8] if isinstance(value, list) else str(value)
 
