@@ -6,6 +6,7 @@ Importing this package registers with LeRobot:
 - policy `prefflow` (a frozen pi05 + a trainable scorer) and its processors,
 - policy `flowdagger` (the FlowDAgger baseline: a frozen base + a trainable noise-steering network),
 - policy `qgf` (the QGF baseline: prefflow's scorer network trained as an outcome critic, guiding the same way),
+- policy `prefflow_temporal` (the temporal-self-attention ablation of prefflow's scorer, for the benchmark),
 - policy `pi05_small` (LeRobot's pi05 at laptop size, for tests and the simulated benchmark),
 - policy `pi0_small` (LeRobot's pi0 with pi05_small's towers, for the pi0 backbone's tests),
 - policy `smolvla_small` (LeRobot's SmolVLA on a small VLM built in code, no Hub download),
@@ -27,13 +28,14 @@ from .policies.prefflow import PrefflowConfig
 from .policies.prefflow import processor_prefflow as _prefflow_processors  # noqa: F401  (registers steps)
 from .policies.flowdagger import FlowDAggerConfig
 from .policies.qgf import QGFConfig
+from .policies.prefflow_temporal import PrefflowTemporalConfig
 from .sim import config_robot as _sim_robot  # noqa: F401  (registers --robot.type=prefflow_sim)
 from .sim import config_teleop as _sim_teleop  # noqa: F401  (registers --teleop.type=prefflow_scripted)
 from .sim import configuration as _sim_configuration  # noqa: F401  (registers the env type; no MuJoCo import)
 from .metaworld import configuration as _metaworld_configuration  # noqa: F401  (registers prefflow_metaworld)
 
-__all__ = ["FlowDAggerConfig", "PI0SmallConfig", "PI05SmallConfig", "PrefflowConfig", "QGFConfig",
-           "SmolVLASmallConfig", "load_scorer"]
+__all__ = ["FlowDAggerConfig", "PI0SmallConfig", "PI05SmallConfig", "PrefflowConfig", "PrefflowTemporalConfig",
+           "QGFConfig", "SmolVLASmallConfig", "load_scorer"]
 __version__ = "0.1.0"
 
 

@@ -34,7 +34,7 @@ from .stage_files import (  # noqa: F401  (re-exported: the benchmark's scripts 
     episodes_for_data_size,
     mean_grad_norm_per_flow_step,
     pair_episode_table,
-    qgf_config,
+    typed_config,
     write_deployed_checkpoint,
 )
 from .stages import StageResult, run_stage
@@ -65,6 +65,9 @@ SCORER_VARIANTS: dict[str, dict] = {
     # an extension of the paper's objective: another takeover episode's human chunk as a negative at each state
     "cross_state": {"lambda_cross_state": 1.0},
 }
+# Variant keys that select a policy type instead of setting a flag; the key keeps its old name, so the stage key
+# (and a cached scorer) is unchanged (policies/prefflow_temporal).
+VARIANT_TYPES = {"temporal_self_attention": "prefflow_temporal"}
 
 
 class Benchmark:
@@ -271,10 +274,12 @@ class Benchmark:
         def build(tmp: Path) -> dict:
             from .label_flips import LABEL_FLIP_KEYS, write_label_flipped_pairs
 
-            args = [f"--config_path={SCORER_CONFIG}", f"--policy.base_path={(base.path / 'model').resolve()}",
+            types = [VARIANT_TYPES[k] for k, v in overrides.items() if k in VARIANT_TYPES and v]
+            config = typed_config(SCORER_CONFIG, tmp / "scorer_config.json", *types) if types else SCORER_CONFIG
+            args = [f"--config_path={config}", f"--policy.base_path={(base.path / 'model').resolve()}",
                     f"--policy.feature_cache_dir={self.workdir.resolve() / 'feature_cache'}"]
             args += [f"--policy.{k}={str(v).lower() if isinstance(v, bool) else v}" for k, v in overrides.items()
-                     if k not in LABEL_FLIP_KEYS]
+                     if k not in LABEL_FLIP_KEYS and k not in VARIANT_TYPES]
             if episodes is not None:
                 args.append(f"--dataset.episodes=[{','.join(map(str, episodes))}]")
             dataset, flips = pairs.path / "dataset", None
@@ -384,7 +389,7 @@ class Benchmark:
         def build(tmp: Path) -> dict:
             sources = [(demos.path / "dataset", 1.0, None), *((w.path / "dataset", 0.0, f) for w, f in kept if f)]
             info = outcome_dataset(sources, tmp / "dataset", scored_steps=10)
-            args = [f"--config_path={qgf_config(SCORER_CONFIG, tmp / 'qgf_config.json')}",
+            args = [f"--config_path={typed_config(SCORER_CONFIG, tmp / 'qgf_config.json', 'qgf')}",
                     f"--policy.base_path={(base.path / 'model').resolve()}",
                     f"--policy.feature_cache_dir={self.workdir.resolve() / 'feature_cache'}"]
             ckpt = lerobot_train(tmp, tmp / "dataset", p.scorer_steps, p.scorer_batch, args, seed, "train_qgf",

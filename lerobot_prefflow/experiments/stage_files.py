@@ -108,10 +108,11 @@ def _last_metrics(log: Path) -> dict:
     return metrics
 
 
-def qgf_config(scorer_config: Path, path: Path) -> Path:
-    """The scorer's training config as a `qgf` one, written to `path`: the QGF critic trains with the scorer's
-    own settings (network, steps, batch, learning rate); only its objective differs (policies/qgf)."""
+def typed_config(scorer_config: Path, path: Path, policy_type: str) -> Path:
+    """The scorer's training config as one of `policy_type` (`qgf`, `prefflow_temporal`), written to `path`: the
+    variant trains with the scorer's own settings (network, steps, batch, learning rate); only what its type changes
+    differs (policies/qgf: the objective; policies/prefflow_temporal: the scorer's architecture)."""
     config = json.loads(Path(scorer_config).read_text())
-    config["policy"]["type"] = "qgf"
+    config["policy"]["type"] = policy_type
     path.write_text(json.dumps(config, indent=2))
     return path

@@ -15,8 +15,9 @@ SCORER_READ_PATTERNS = ["*.json", "*.safetensors"]
 PICKLE_SUFFIXES = (".bin", ".pt", ".pth", ".pkl", ".pickle", ".ckpt")
 PROCESSOR_FILES = ("policy_preprocessor.json", "policy_postprocessor.json")
 # Fields fixed by the trained weights: at load time they always come from the repo's own config.json.
+# (The scorer's architecture beyond these is its config type, e.g. `prefflow_temporal`.)
 TRAINED_FIELDS = ("base_fingerprint", "scored_steps", "scorer_width", "scorer_heads", "scorer_layers",
-                  "feature_source", "temporal_self_attention")
+                  "feature_source")
 
 
 def download_scorer(repo_id: str, revision: str | None = None, **hub_kwargs) -> Path:

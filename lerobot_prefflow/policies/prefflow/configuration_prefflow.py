@@ -11,7 +11,7 @@ import tempfile
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal
+from typing import ClassVar, Literal
 
 from lerobot.configs import NormalizationMode, PreTrainedConfig
 from lerobot.optim import AdamWConfig, CosineDecayWithWarmupSchedulerConfig
@@ -38,10 +38,13 @@ REMOVED_FIELDS: dict[str, tuple[object, str]] = {
                                "e.g. LeRobotPolicyAdapter(..., wrap=shuffled_context)"),
     "objective": ("preference", "the `qgf` policy type for the QGF baseline's outcome critic: lerobot-train "
                                 "--policy.type=qgf (lerobot_prefflow.policies.qgf)"),
+    "temporal_self_attention": (False, "the `prefflow_temporal` policy type for the temporal-self-attention "
+                                       "ablation: lerobot-train --policy.type=prefflow_temporal "
+                                       "(lerobot_prefflow.policies.prefflow_temporal)"),
 }
 # The weights hold their effect already; deployment never read them.
 TRAINING_ONLY_REMOVED = ("label_flip_fraction", "label_flip_seed", "objective")
-PREFFLOW_FAMILY = ("prefflow", "qgf")  # policy types whose config is a PrefflowConfig
+PREFFLOW_FAMILY = ("prefflow", "qgf", "prefflow_temporal")  # policy types whose config is a PrefflowConfig
 _warned_removed: set[str] = set()
 
 
@@ -50,6 +53,13 @@ def migrate_removed_fields(raw: dict, where: str = "config.json") -> dict:
     default or training-only; a deployment control set to act raises, naming its replacement. The old flat
     guidance fields move into `guidance` (`guidance_config.FLAT_FIELDS`), with one warning."""
     raw, moved = nest_flat_fields(raw)
+    if raw.get("temporal_self_attention") is True and raw.get("type") == "prefflow":
+        # The weights hold the ablation's attention layers: the checkpoint is a `prefflow_temporal` one.
+        raw = {**raw, "type": "prefflow_temporal"}
+        raw.pop("temporal_self_attention")
+        logger.warning("prefflow: an older %s sets `temporal_self_attention=true`; it loads as the "
+                       "`prefflow_temporal` policy type (docs/flags.md). Re-save it to update: "
+                       "PrefflowConfig.from_pretrained(path).save_pretrained(path).", where)
     if moved and "guidance" not in _warned_removed:
         _warned_removed.add("guidance")
         logger.warning("prefflow: reading the flat guidance fields of an older %s as `guidance.*`: %s "
@@ -115,8 +125,9 @@ class PrefflowConfig(FrozenBaseConfigMixin, PreTrainedConfig):
     scorer_dropout: float = 0.0
     # Which frozen tokens the scorer reads: pi05's prefix input embeddings or its prefix hidden states.
     feature_source: FeatureSource = "prefix_hidden_states"
-    # Architecture ablation: self-attention among the K action tokens before the score heads.
-    temporal_self_attention: bool = False
+    # Not a field: the architecture of the type. The `prefflow_temporal` ablation (policies/prefflow_temporal)
+    # adds self-attention among the K action tokens before the score heads.
+    temporal_self_attention: ClassVar[bool] = False
 
     # --- Objective (all in the base's normalised action coordinates) -----------------------------------------
     temperature: float = 1.0  # τ of the Bradley-Terry likelihood
