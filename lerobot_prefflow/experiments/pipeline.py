@@ -98,6 +98,11 @@ class Benchmark:
                                                 "cached": result.skipped}
         return result
 
+    @property
+    def scored_steps(self) -> int:
+        """K as the scorers train (the scorer config's `scored_steps`): the pairs' and the QGF critic's window."""
+        return json.loads(SCORER_CONFIG.read_text())["policy"]["scored_steps"]
+
     def _task_dir(self, task: str, deployed: bool = True) -> Path:
         """`workdir/task`, or below it a folder per non-default split the stage depends on (demos, base: the demo
         split; the rest: both), so a preset on other splits never rebuilds over the default splits' stages."""
@@ -205,15 +210,17 @@ class Benchmark:
     # 4. ---------------------------------------------------------------------------------------------------
     def pairs(self, task: str, base: StageResult, takeovers: StageResult, demos: StageResult,
               name: str = "pairs") -> StageResult:
-        inputs = {"base": base.key, "takeovers": takeovers.key, "demos": demos.key, "k": 10}
+        k = self.scored_steps
+        inputs = {"base": base.key, "takeovers": takeovers.key, "demos": demos.key, "k": k}
 
         def build(tmp: Path) -> dict:
             out = tmp / "dataset"
             # Each recording's own repo id (`local/<stage folder>_<task>`): prefflow-tune tells episodes apart by it.
             run_script([str(BIN / "prefflow-pairs"), f"--takeovers.repo_id=local/{takeovers.path.name}_{task}",
-                  f"--takeovers.root={takeovers.path / 'dataset'}", f"--demos.repo_id=local/{demos.path.name}_{task}",
-                  f"--demos.root={demos.path / 'dataset'}", f"--policy.path={base.path / 'model'}",
-                  f"--output.repo_id=local/{name}_{task}", f"--output.root={out}"], tmp / "pairs.log")
+                        f"--takeovers.root={takeovers.path / 'dataset'}",
+                        f"--demos.repo_id=local/{demos.path.name}_{task}", f"--demos.root={demos.path / 'dataset'}",
+                        f"--policy.path={base.path / 'model'}", f"--output.repo_id=local/{name}_{task}",
+                        f"--output.root={out}", f"--scored_steps={k}"], tmp / "pairs.log")
             return _pairs_counts(out)
 
         return self._stage(f"{name}:{task}", self._task_dir(task) / name, inputs, build)
@@ -226,9 +233,9 @@ class Benchmark:
 
         def build(tmp: Path) -> dict:
             by_path = {str((r.path / "model").resolve()): v for v, r in scorers.items()}
-            run_script([str(BIN / "prefflow-tune"), *(f"--policy.path={path}" for path in by_path), "--rank_features",
-                  f"--holdout.root={heldout.path / 'dataset'}", "--progress=false", "--policy.device=cpu",
-                  f"--save={tmp / 'tune.json'}"], tmp / "rank.log")
+            run_script([str(BIN / "prefflow-tune"), *(f"--policy.path={path}" for path in by_path),
+                        "--rank_features", f"--holdout.root={heldout.path / 'dataset'}", "--progress=false",
+                        "--policy.device=cpu", f"--save={tmp / 'tune.json'}"], tmp / "rank.log")
             ranked = json.loads((tmp / "tune.json").read_text())["ranking"]
             ranking = [{**r, "variant": by_path[r["scorer"]]} for r in ranked]
             (tmp / "ranking.json").write_text(json.dumps(ranking, indent=2, default=str))
@@ -250,9 +257,10 @@ class Benchmark:
         def build(tmp: Path) -> dict:
             model = tmp / "model"
             shutil.copytree((scorer.path / "model").resolve(), model)
-            run_script([str(BIN / "prefflow-tune"), f"--policy.path={model}", f"--holdout.root={heldout.path / 'dataset'}",
-                  f"--lambdas={lambdas}", f"--schedules={','.join(schedules)}", "--write", "--progress=false",
-                  "--policy.device=cpu"], tmp / "tune.log")
+            run_script([str(BIN / "prefflow-tune"), f"--policy.path={model}",
+                        f"--holdout.root={heldout.path / 'dataset'}", f"--lambdas={lambdas}",
+                        f"--schedules={','.join(schedules)}", "--write", "--progress=false", "--policy.device=cpu"],
+                       tmp / "tune.log")
             record = json.loads((model / "tuning.json").read_text())
             config = json.loads((model / "config.json").read_text())
             return {"guidance": config["guidance"], "record": record.get("choice", record.get("chosen"))}
@@ -388,7 +396,7 @@ class Benchmark:
 
         def build(tmp: Path) -> dict:
             sources = [(demos.path / "dataset", 1.0, None), *((w.path / "dataset", 0.0, f) for w, f in kept if f)]
-            info = outcome_dataset(sources, tmp / "dataset", scored_steps=10)
+            info = outcome_dataset(sources, tmp / "dataset", scored_steps=self.scored_steps)
             args = [f"--config_path={typed_config(SCORER_CONFIG, tmp / 'qgf_config.json', 'qgf')}",
                     f"--policy.base_path={(base.path / 'model').resolve()}",
                     f"--policy.feature_cache_dir={self.workdir.resolve() / 'feature_cache'}"]

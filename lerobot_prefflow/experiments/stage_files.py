@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
+from lerobot_prefflow.data.schema import ROLE, ROLE_ANCHOR, ROLE_PAIR, SOURCE_EPISODE
 from lerobot_prefflow.sim import SIM_VERSION
 
 
@@ -64,19 +65,19 @@ def _pairs_counts(root: Path) -> dict:
     import pandas as pd
 
     meta = LeRobotDatasetMetadata(f"local/{root.name}", root=root)
-    roles = np.concatenate([pd.read_parquet(f, columns=["observation.prefflow.role"])["observation.prefflow.role"]
+    roles = np.concatenate([pd.read_parquet(f, columns=[ROLE])[ROLE]
                             .map(lambda v: float(np.asarray(v).reshape(-1)[0])).to_numpy()
                             for f in sorted((root / "data").rglob("*.parquet"))])
-    return {"pairs": int((roles == 1.0).sum()), "anchors": int((roles == 2.0).sum()),
+    return {"pairs": int((roles == ROLE_PAIR).sum()), "anchors": int((roles == ROLE_ANCHOR).sum()),
             "episodes": meta.total_episodes, "frames": meta.total_frames}
 
 
 def pair_episode_table(root: Path) -> dict[int, tuple[float, int]]:
-    """Output episode → (role, source episode) of a pairs dataset (role 1 = pairs, 2 = anchors)."""
+    """Output episode → (role, source episode) of a pairs dataset (`ROLE_PAIR` or `ROLE_ANCHOR`)."""
     import pandas as pd
 
     table: dict[int, tuple[float, int]] = {}
-    cols = ["episode_index", "observation.prefflow.role", "prefflow.source_episode"]
+    cols = ["episode_index", ROLE, SOURCE_EPISODE]
     for f in sorted((Path(root) / "data").rglob("*.parquet")):
         df = pd.read_parquet(f, columns=cols)
         for ep, role, src in zip(*(df[c] for c in cols), strict=True):
@@ -87,7 +88,7 @@ def pair_episode_table(root: Path) -> dict[int, tuple[float, int]]:
 def episodes_for_data_size(root: Path, n_takeover_episodes: int) -> list[int]:
     """Pairs-dataset episodes made from the first n takeover episodes, plus every anchor episode."""
     return sorted(ep for ep, (role, src) in pair_episode_table(root).items()
-                  if role == 2.0 or (role == 1.0 and src < n_takeover_episodes))
+                  if role == ROLE_ANCHOR or (role == ROLE_PAIR and src < n_takeover_episodes))
 
 
 def _last_metrics(log: Path) -> dict:
