@@ -22,7 +22,7 @@ import numpy as np
 if __package__ in (None, ""):  # run as a file: the repository root on the path, for `benchmarks.common`
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from benchmarks.common import policy_observation, register_plugin  # noqa: E402
+from benchmarks.common import existing_path, policy_observation, register_plugin  # noqa: E402
 
 
 def _mm(x: np.ndarray) -> str:
@@ -104,8 +104,9 @@ def fit(policy_path: str, dataset_root: str) -> None:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--policy.path", dest="policy_path", required=True)
-    parser.add_argument("--dataset.root", dest="dataset_root", required=True, help="the demos the base trained on")
+    parser.add_argument("--policy.path", dest="policy_path", required=True, type=existing_path)
+    parser.add_argument("--dataset.root", dest="dataset_root", required=True, type=existing_path,
+                        help="the demos the base trained on")
     args = parser.parse_args()
     register_plugin()
     sensitivity(args.policy_path)

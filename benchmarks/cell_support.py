@@ -14,9 +14,15 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 
 import numpy as np
+
+if __package__ in (None, ""):  # run as a file: the repository root on the path, for `benchmarks.common`
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from benchmarks.common import existing_path  # noqa: E402
 
 
 def rim_actions(root: Path, rim: float) -> np.ndarray:
@@ -33,7 +39,8 @@ def rim_actions(root: Path, rim: float) -> np.ndarray:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--demos", required=True, type=Path, help="root of a demos dataset (prefflow-sim demos)")
+    parser.add_argument("--demos", required=True, type=existing_path,
+                        help="root of a demos dataset (prefflow-sim demos)")
     parser.add_argument("--task", default="usb")
     parser.add_argument("--split", default="deploy_cells")
     parser.add_argument("--rim", type=float, default=0.005, help="tip height below which a frame is at the rim (m)")

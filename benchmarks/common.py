@@ -9,6 +9,7 @@ import what they need when called. Scripts import it as `benchmarks.common`; a s
 
 from __future__ import annotations
 
+import argparse
 import json
 import os
 import random
@@ -158,10 +159,19 @@ def print_table(title: str, header: list[str], rows: list[list]) -> None:
         print("| " + " | ".join(f"{x:.2f}" if isinstance(x, float) else str(x) for x in row) + " |")
 
 
+def existing_path(value: str) -> Path:
+    """An argparse `type` for a local checkpoint or dataset: a missing one is refused while parsing, naming it,
+    instead of failing deep inside LeRobot's loaders after torch has been imported."""
+    path = Path(value).expanduser()
+    if not path.exists():
+        raise argparse.ArgumentTypeError(f"{value}: no such file or folder")
+    return path
+
+
 # ------------------------------------------------------------------ frozen policies in the simulated env
 def add_sim_policy_args(parser, split: str, episodes: int) -> None:
     """The arguments of the scripts that roll a frozen LeRobot policy out in the simulated insertion env."""
-    parser.add_argument("--policy.path", dest="policy_path", required=True)
+    parser.add_argument("--policy.path", dest="policy_path", required=True, type=existing_path)
     parser.add_argument("--task", default="usb", help="a task of lerobot_prefflow.sim.tasks.TASKS (default: usb)")
     parser.add_argument("--split", default=split,
                         help=f"a split of lerobot_prefflow.sim.tasks.SPLITS (default: {split})")

@@ -18,12 +18,13 @@ from pathlib import Path
 if __package__ in (None, ""):  # run as a file: the repository root on the path, for `benchmarks.common`
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from benchmarks.common import print_table  # noqa: E402
+from benchmarks.common import existing_path, print_table  # noqa: E402
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--model", required=True, help="a deployed checkpoint folder (pretrained_model)")
+    parser.add_argument("--model", required=True, type=existing_path,
+                        help="a deployed checkpoint folder (pretrained_model)")
     parser.add_argument("--task", default="charger")
     parser.add_argument("--episodes", type=int, default=20)
     parser.add_argument("--batch-sizes", default="5,10")

@@ -29,7 +29,7 @@ import numpy as np
 if __package__ in (None, ""):  # run as a file: the repository root on the path, for `benchmarks.common`
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from benchmarks.common import register_plugin  # noqa: E402
+from benchmarks.common import existing_path, register_plugin  # noqa: E402
 
 DIMS = ("x mm", "y mm", "z mm", "yaw °")
 CLEARANCE = {"usb": 0.0004, "ethernet": 0.0005, "sata": 0.0003, "charger": 0.0005}
@@ -41,8 +41,8 @@ def _row(values: np.ndarray) -> str:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--policy.path", dest="policy_path", required=True)
-    parser.add_argument("--dataset.root", dest="dataset_root", required=True)
+    parser.add_argument("--policy.path", dest="policy_path", required=True, type=existing_path)
+    parser.add_argument("--dataset.root", dest="dataset_root", required=True, type=existing_path)
     parser.add_argument("--task", default="usb")
     parser.add_argument("--frames", type=int, default=64)
     parser.add_argument("--seeds", type=int, default=8)

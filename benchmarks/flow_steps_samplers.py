@@ -34,7 +34,7 @@ from pathlib import Path
 if __package__ in (None, ""):  # run as a file: the repository root on the path, for `benchmarks.common`
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from benchmarks.common import env_actions, policy_observation, success_cell, success_row  # noqa: E402
+from benchmarks.common import env_actions, existing_path, policy_observation, success_cell, success_row  # noqa: E402
 
 VARIANTS = ("pi05", "pad_on_path", "dims_from_one_step")
 
@@ -80,7 +80,8 @@ class VariantSampler:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--policy.path", dest="policy_path", required=True, help="a pi05 / pi05_small checkpoint")
+    parser.add_argument("--policy.path", dest="policy_path", required=True, type=existing_path,
+                        help="a pi05 / pi05_small checkpoint")
     parser.add_argument("--task", default="usb")
     parser.add_argument("--splits", nargs="+", default=["demo", "deploy"])
     parser.add_argument("--steps", type=int, nargs="+", default=[10], help="flow steps T")

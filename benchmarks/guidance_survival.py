@@ -24,15 +24,17 @@ import numpy as np
 if __package__ in (None, ""):  # run as a file: the repository root on the path, for `benchmarks.common`
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from benchmarks.common import print_table, write_json  # noqa: E402
+from benchmarks.common import existing_path, print_table, write_json  # noqa: E402
 
 DIMS = ("x", "y", "z", "yaw")
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--policy.path", dest="policy_path", required=True, help="a prefflow pretrained_model folder")
-    parser.add_argument("--dataset.root", dest="dataset_root", required=True, help="a pairs dataset (observations)")
+    parser.add_argument("--policy.path", dest="policy_path", required=True, type=existing_path,
+                        help="a prefflow pretrained_model folder")
+    parser.add_argument("--dataset.root", dest="dataset_root", required=True, type=existing_path,
+                        help="a pairs dataset (observations)")
     parser.add_argument("--flow-steps", type=int, nargs="+", default=[3, 10])
     parser.add_argument("--frames", type=int, default=64)
     parser.add_argument("--batch-size", type=int, default=16)

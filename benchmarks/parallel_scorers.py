@@ -21,13 +21,14 @@ from pathlib import Path
 if __package__ in (None, ""):  # run as a file: the repository root on the path, for `benchmarks.common`
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from benchmarks.common import print_table  # noqa: E402
+from benchmarks.common import existing_path, print_table  # noqa: E402
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--pairs", type=Path, required=True, help="a prefflow-pairs dataset folder")
-    parser.add_argument("--base", type=Path, required=True, help="the frozen base checkpoint (pretrained_model)")
+    parser.add_argument("--pairs", type=existing_path, required=True, help="a prefflow-pairs dataset folder")
+    parser.add_argument("--base", type=existing_path, required=True,
+                        help="the frozen base checkpoint (pretrained_model)")
     parser.add_argument("--steps", type=int, default=300)
     parser.add_argument("--cache-dir", type=Path, default=None, help="conditioning-feature cache folder")
     parser.add_argument("--out", type=Path, default=Path("/tmp/parallel_scorers"))

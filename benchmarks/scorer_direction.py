@@ -21,13 +21,13 @@ import numpy as np
 if __package__ in (None, ""):  # run as a file: the repository root on the path, for `benchmarks.common`
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from benchmarks.common import register_plugin  # noqa: E402
+from benchmarks.common import existing_path, register_plugin  # noqa: E402
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--policy.path", dest="policy_path", required=True)
-    parser.add_argument("--dataset.root", dest="root", required=True)
+    parser.add_argument("--policy.path", dest="policy_path", required=True, type=existing_path)
+    parser.add_argument("--dataset.root", dest="root", required=True, type=existing_path)
     parser.add_argument("--pairs", type=int, default=256, help="pairs to sample evenly from the dataset")
     parser.add_argument("--batch", type=int, default=32)
     args = parser.parse_args()
