@@ -13,11 +13,8 @@ import hashlib
 import json
 import logging
 import math
-import os
 import re
 import shutil
-import subprocess
-import sys
 import time
 from collections.abc import Callable
 from dataclasses import asdict
@@ -29,6 +26,7 @@ from lerobot_prefflow.sim import SIM_VERSION
 
 from .console import Console, output_to
 from .presets import Preset
+from .runner import BIN, SCORER_THREADS, lerobot_train, run_script  # noqa: F401  (SCORER_THREADS re-exported)
 from .stage_files import (  # noqa: F401  (re-exported: the benchmark's scripts and tests import them from here)
     _last_metrics,
     _pairs_counts,
@@ -36,13 +34,12 @@ from .stage_files import (  # noqa: F401  (re-exported: the benchmark's scripts 
     episodes_for_data_size,
     mean_grad_norm_per_flow_step,
     pair_episode_table,
-    qgf_config,
+    typed_config,
     write_deployed_checkpoint,
 )
 from .stages import StageResult, run_stage
 
 logger = logging.getLogger(__name__)
-BIN = Path(sys.executable).parent
 BASE_CONFIG = config_file("sim/base_pi05_small.json")
 SCORER_CONFIG = config_file("sim/scorer_prefflow.json")
 # QGF's failed base rollouts come from the takeovers seed range, above the takeover episodes' own seeds; at most
@@ -68,42 +65,9 @@ SCORER_VARIANTS: dict[str, dict] = {
     # an extension of the paper's objective: another takeover episode's human chunk as a negative at each state
     "cross_state": {"lambda_cross_state": 1.0},
 }
-
-
-def _env() -> dict:
-    return dict(os.environ, HF_HUB_OFFLINE=os.environ.get("HF_HUB_OFFLINE", "1"), WANDB_MODE="disabled",
-                MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"), LP_NUM_THREADS=os.environ.get("LP_NUM_THREADS", "0"))
-
-
-def _run(cmd: list[str], log_file: Path, extra_env: dict | None = None) -> None:
-    """Run a console script, its output in `log_file`; on failure show the end of the log."""
-    log_file.parent.mkdir(parents=True, exist_ok=True)
-    with open(log_file, "w") as log:
-        proc = subprocess.run(cmd, stdout=log, stderr=subprocess.STDOUT, env={**_env(), **(extra_env or {})},
-                              cwd=log_file.parent)
-    if proc.returncode != 0:
-        tail = log_file.read_text()[-4000:]
-        raise RuntimeError(f"`{' '.join(cmd[:3])} …` failed (exit {proc.returncode}); see {log_file}:\n{tail}")
-
-
-# The scorer (and the QGF critic) train on one thread. Two one-thread trainings side by side finish in 38.0 s
-# against 58.3 s for two two-thread ones in turn (300 steps, benchmarks/parallel_scorers.py), and with a second
-# thread a step took 20x longer whenever another job held a core (OpenMP threads waiting on each other: the update
-# took 1.36 s against 0.07 s).
-SCORER_THREADS = 1
-
-
-def lerobot_train(out: Path, dataset_root: Path, steps: int, batch: int, policy_args: list[str], seed: int,
-                  log_name: str, threads: int | None = None, save_every: int | None = None) -> Path:
-    """lerobot-train into `out/train`; returns the final `pretrained_model` folder. `threads`: torch's CPU threads;
-    `save_every`: also keep the checkpoints of every multiple of it (`train/checkpoints/<step:06d>`)."""
-    cmd = [str(BIN / "lerobot-train"), *policy_args, f"--dataset.repo_id=local/{dataset_root.name}",
-           f"--dataset.root={dataset_root}", f"--output_dir={out / 'train'}", f"--steps={steps}",
-           f"--save_freq={save_every or steps}", f"--batch_size={batch}", f"--seed={seed}", "--policy.device=cpu",
-           "--policy.push_to_hub=false", "--trackio.enable=false", "--num_workers=0", f"--log_freq={max(1, steps // 20)}"]
-    _run(cmd, out / f"{log_name}.log",
-         {"OMP_NUM_THREADS": str(threads), "MKL_NUM_THREADS": str(threads)} if threads else None)
-    return out / "train" / "checkpoints" / "last" / "pretrained_model"
+# Variant keys that select a policy type instead of setting a flag; the key keeps its old name, so the stage key
+# (and a cached scorer) is unchanged (policies/prefflow_temporal).
+VARIANT_TYPES = {"temporal_self_attention": "prefflow_temporal"}
 
 
 class Benchmark:
@@ -133,6 +97,11 @@ class Benchmark:
         self.stage_seconds[str(result.path)] = {"stage": kind, "seconds": result.info.get("seconds"),
                                                 "cached": result.skipped}
         return result
+
+    @property
+    def scored_steps(self) -> int:
+        """K as the scorers train (the scorer config's `scored_steps`): the pairs' and the QGF critic's window."""
+        return json.loads(SCORER_CONFIG.read_text())["policy"]["scored_steps"]
 
     def _task_dir(self, task: str, deployed: bool = True) -> Path:
         """`workdir/task`, or below it a folder per non-default split the stage depends on (demos, base: the demo
@@ -241,15 +210,17 @@ class Benchmark:
     # 4. ---------------------------------------------------------------------------------------------------
     def pairs(self, task: str, base: StageResult, takeovers: StageResult, demos: StageResult,
               name: str = "pairs") -> StageResult:
-        inputs = {"base": base.key, "takeovers": takeovers.key, "demos": demos.key, "k": 10}
+        k = self.scored_steps
+        inputs = {"base": base.key, "takeovers": takeovers.key, "demos": demos.key, "k": k}
 
         def build(tmp: Path) -> dict:
             out = tmp / "dataset"
             # Each recording's own repo id (`local/<stage folder>_<task>`): prefflow-tune tells episodes apart by it.
-            _run([str(BIN / "prefflow-pairs"), f"--takeovers.repo_id=local/{takeovers.path.name}_{task}",
-                  f"--takeovers.root={takeovers.path / 'dataset'}", f"--demos.repo_id=local/{demos.path.name}_{task}",
-                  f"--demos.root={demos.path / 'dataset'}", f"--policy.path={base.path / 'model'}",
-                  f"--output.repo_id=local/{name}_{task}", f"--output.root={out}"], tmp / "pairs.log")
+            run_script([str(BIN / "prefflow-pairs"), f"--takeovers.repo_id=local/{takeovers.path.name}_{task}",
+                        f"--takeovers.root={takeovers.path / 'dataset'}",
+                        f"--demos.repo_id=local/{demos.path.name}_{task}", f"--demos.root={demos.path / 'dataset'}",
+                        f"--policy.path={base.path / 'model'}", f"--output.repo_id=local/{name}_{task}",
+                        f"--output.root={out}", f"--scored_steps={k}"], tmp / "pairs.log")
             return _pairs_counts(out)
 
         return self._stage(f"{name}:{task}", self._task_dir(task) / name, inputs, build)
@@ -262,9 +233,9 @@ class Benchmark:
 
         def build(tmp: Path) -> dict:
             by_path = {str((r.path / "model").resolve()): v for v, r in scorers.items()}
-            _run([str(BIN / "prefflow-tune"), *(f"--policy.path={path}" for path in by_path), "--rank_features",
-                  f"--holdout.root={heldout.path / 'dataset'}", "--progress=false", "--policy.device=cpu",
-                  f"--save={tmp / 'tune.json'}"], tmp / "rank.log")
+            run_script([str(BIN / "prefflow-tune"), *(f"--policy.path={path}" for path in by_path),
+                        "--rank_features", f"--holdout.root={heldout.path / 'dataset'}", "--progress=false",
+                        "--policy.device=cpu", f"--save={tmp / 'tune.json'}"], tmp / "rank.log")
             ranked = json.loads((tmp / "tune.json").read_text())["ranking"]
             ranking = [{**r, "variant": by_path[r["scorer"]]} for r in ranked]
             (tmp / "ranking.json").write_text(json.dumps(ranking, indent=2, default=str))
@@ -286,9 +257,10 @@ class Benchmark:
         def build(tmp: Path) -> dict:
             model = tmp / "model"
             shutil.copytree((scorer.path / "model").resolve(), model)
-            _run([str(BIN / "prefflow-tune"), f"--policy.path={model}", f"--holdout.root={heldout.path / 'dataset'}",
-                  f"--lambdas={lambdas}", f"--schedules={','.join(schedules)}", "--write", "--progress=false",
-                  "--policy.device=cpu"], tmp / "tune.log")
+            run_script([str(BIN / "prefflow-tune"), f"--policy.path={model}",
+                        f"--holdout.root={heldout.path / 'dataset'}", f"--lambdas={lambdas}",
+                        f"--schedules={','.join(schedules)}", "--write", "--progress=false", "--policy.device=cpu"],
+                       tmp / "tune.log")
             record = json.loads((model / "tuning.json").read_text())
             config = json.loads((model / "config.json").read_text())
             return {"guidance": config["guidance"], "record": record.get("choice", record.get("chosen"))}
@@ -310,10 +282,12 @@ class Benchmark:
         def build(tmp: Path) -> dict:
             from .label_flips import LABEL_FLIP_KEYS, write_label_flipped_pairs
 
-            args = [f"--config_path={SCORER_CONFIG}", f"--policy.base_path={(base.path / 'model').resolve()}",
+            types = [VARIANT_TYPES[k] for k, v in overrides.items() if k in VARIANT_TYPES and v]
+            config = typed_config(SCORER_CONFIG, tmp / "scorer_config.json", *types) if types else SCORER_CONFIG
+            args = [f"--config_path={config}", f"--policy.base_path={(base.path / 'model').resolve()}",
                     f"--policy.feature_cache_dir={self.workdir.resolve() / 'feature_cache'}"]
             args += [f"--policy.{k}={str(v).lower() if isinstance(v, bool) else v}" for k, v in overrides.items()
-                     if k not in LABEL_FLIP_KEYS]
+                     if k not in LABEL_FLIP_KEYS and k not in VARIANT_TYPES]
             if episodes is not None:
                 args.append(f"--dataset.episodes=[{','.join(map(str, episodes))}]")
             dataset, flips = pairs.path / "dataset", None
@@ -422,8 +396,8 @@ class Benchmark:
 
         def build(tmp: Path) -> dict:
             sources = [(demos.path / "dataset", 1.0, None), *((w.path / "dataset", 0.0, f) for w, f in kept if f)]
-            info = outcome_dataset(sources, tmp / "dataset", scored_steps=10)
-            args = [f"--config_path={qgf_config(SCORER_CONFIG, tmp / 'qgf_config.json')}",
+            info = outcome_dataset(sources, tmp / "dataset", scored_steps=self.scored_steps)
+            args = [f"--config_path={typed_config(SCORER_CONFIG, tmp / 'qgf_config.json', 'qgf')}",
                     f"--policy.base_path={(base.path / 'model').resolve()}",
                     f"--policy.feature_cache_dir={self.workdir.resolve() / 'feature_cache'}"]
             ckpt = lerobot_train(tmp, tmp / "dataset", p.scorer_steps, p.scorer_batch, args, seed, "train_qgf",
@@ -456,7 +430,7 @@ class Benchmark:
                   "overrides": overrides, "episode_length": p.episode_length, "batch_size": batch_size}
         if checkpoint != "model":
             inputs["checkpoint"] = checkpoint
-        tag = "_".join(f"{k}{_tag(v)}" for k, v in sorted(overrides.items())) or "default"
+        tag = "_".join(f"{k}{override_tag(v)}" for k, v in sorted(overrides.items())) or "default"
         tag += "" if checkpoint == "model" else f"_{checkpoint}"
 
         def build(tmp: Path) -> dict:
@@ -482,7 +456,7 @@ class Benchmark:
                            inputs, build)
 
 
-def _tag(value) -> str:
+def override_tag(value) -> str:
     """An override in a folder name: a list (the constant correction's offset) as a short hash, no spaces."""
     return hashlib.sha256(json.dumps(value).encode()).hexdigest()[:8] if isinstance(value, list) else str(value)
 
