@@ -93,8 +93,10 @@ PRESETS: dict[str, Preset] = {
     # (`deploy_cells`) that a constant cannot close, with Table IV's two controls (the constant correction and the
     # shuffled context) beside it. The base is the `main` preset's (50 demos, 1,500 steps), shipped in the package
     # (shipped_base.py), so the run starts at the takeovers; every later stage has the `main` preset's sizes,
-    # without its Intervention BC and QGF baselines. The scorer reads `prefix_both` (input embeddings and hidden
-    # states), the source the table1 run's offline ranking on held-out takeovers chose (docs/table1_protocol.md).
+    # without its Intervention BC and QGF baselines. The scorer reads `prefix_both`, fixed without a ranking stage to
+    # stay short: it holds both other sources, the input embeddings that show the cell (a probe decodes it 72 % of
+    # the time against 8 % from the hidden states, docs/deploy_cells.md) and the hidden states; table1's offline
+    # ranking on held-out takeovers (seed 0) put it first on Ethernet and second on USB.
     "quick": Preset(
         name="quick", tasks=("usb",), demos=50, base_steps=1500, base_batch=32, takeover_episodes=50,
         failed_rollouts=0, scorer_steps=600, scorer_batch=32, bc_steps=0, val_episodes=10, eval_episodes=50,
