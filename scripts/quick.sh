@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Set up the environment (cached venv, see setup_env.sh) and run the quick simulated experiment (~10 min on 2 CPU
+# Set up the environment (cached venv, see setup_env.sh) and run the quick simulated experiment (~11 min on 2 CPU
 # cores): the shipped, trained pi05_small USB base (lerobot_prefflow/shipped_bases/usb, fingerprint-checked) →
 # anchor demos → scripted takeovers on the multi-cell gap (deploy_cells) → pairs → scorer (lerobot-train) → λ and
 # the constant's scale on validation seeds → the frozen base, the constant correction, the shuffled context and

@@ -89,7 +89,7 @@ class Preset:
 
 
 PRESETS: dict[str, Preset] = {
-    # The frozen base against PreferenceFlow on USB in about 10 minutes on 2 CPU cores, on the multi-cell gap
+    # The frozen base against PreferenceFlow on USB in about 11 minutes on one CPU core, on the multi-cell gap
     # (`deploy_cells`) that a constant cannot close, with Table IV's two controls (the constant correction and the
     # shuffled context) beside it. The base is the `main` preset's (50 demos, 1,500 steps), shipped in the package
     # (shipped_base.py), so the run starts at the takeovers; every later stage has the `main` preset's sizes,
@@ -102,7 +102,7 @@ PRESETS: dict[str, Preset] = {
         failed_rollouts=0, scorer_steps=600, scorer_batch=32, bc_steps=0, val_episodes=10, eval_episodes=50,
         guidance_grid=(0.25, 0.5, 1.0, 2.0, 4.0), data_sizes=(0, 50), latency_repeats=10, ablations=False,
         baselines=False, shipped_base=True, deploy_split="deploy_cells", controls=True,
-        feature_sources=("prefix_both",), expected_minutes=8,
+        feature_sources=("prefix_both",), expected_minutes=11,  # docs/quick: 10 min 54 s on one core
     ),
     # The paper's protocol (50 demos, 50 takeover episodes, 50 trials per task and method). On 2 CPU cores, with
     # two tasks built at a time, seed 2 ran from nothing in 105 min (docs/results.md §0d), before QGF's rollouts
