@@ -159,13 +159,14 @@ def print_table(title: str, header: list[str], rows: list[list]) -> None:
         print("| " + " | ".join(f"{x:.2f}" if isinstance(x, float) else str(x) for x in row) + " |")
 
 
-def existing_path(value: str) -> str:
+def existing_path(value: str) -> Path:
     """An argparse `type` for a local checkpoint or dataset: a missing one is refused while parsing, naming it,
-    instead of failing deep inside LeRobot's loaders after torch has been imported. Returned as the string given
-    (the scripts write their arguments into their JSON)."""
-    if not Path(value).expanduser().exists():
+    instead of failing deep inside LeRobot's loaders after torch has been imported. (Scripts that write their
+    arguments into a JSON pass `default=str`.)"""
+    path = Path(value).expanduser()
+    if not path.exists():
         raise argparse.ArgumentTypeError(f"{value}: no such file or folder")
-    return value
+    return path
 
 
 # ------------------------------------------------------------------ frozen policies in the simulated env

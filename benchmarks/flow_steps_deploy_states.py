@@ -115,7 +115,7 @@ def main() -> None:
                   f"{1e3 * s[0]:.3f}, {1e3 * s[1]:.3f} | {np.degrees(s[3]):.3f} | {1e3 * m:.3f} | {f:.2f} |")
     if args.json:
         with open(args.json, "w") as fh:
-            json.dump({"args": vars(args), "rows": rows}, fh, indent=2)
+            json.dump({"args": vars(args), "rows": rows}, fh, indent=2, default=str)
 
 
 if __name__ == "__main__":

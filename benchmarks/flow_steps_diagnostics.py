@@ -156,7 +156,7 @@ def main() -> None:
             x = x - v / 10
     if args.json:
         with open(args.json, "w") as f:
-            json.dump(out, f, indent=2)
+            json.dump(out, f, indent=2, default=str)
 
 
 if __name__ == "__main__":

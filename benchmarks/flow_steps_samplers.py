@@ -131,7 +131,7 @@ def main() -> None:
         print(f"| {r['split']} | {r['flow_steps']} | {r['variant']}{dims} | {success_cell(r)} |")
     if args.json:
         with open(args.json, "w") as f:
-            json.dump({"args": vars(args), "seeds": seeds, "rows": rows}, f, indent=2)
+            json.dump({"args": vars(args), "seeds": seeds, "rows": rows}, f, indent=2, default=str)
 
 
 if __name__ == "__main__":

@@ -32,7 +32,6 @@ from benchmarks.common import (  # noqa: E402
     open_sim_policy,
     policy_observation,
 )
-from lerobot_prefflow.policies.prefflow.configuration_prefflow import PrefflowConfig  # noqa: E402
 
 
 def collect(env, adapter, seeds, max_height: float) -> list[dict]:
@@ -126,6 +125,7 @@ def main() -> None:
 
     import torch
 
+    from lerobot_prefflow.policies.prefflow.configuration_prefflow import PrefflowConfig  # torch: after --help
     from lerobot_prefflow.sim.seeds import episode_seeds
 
     torch.set_num_threads(1)
@@ -147,7 +147,7 @@ def main() -> None:
     print(f"\nshare of the push's x/y variance between cells: {summary['between_cell_share']}; figure: {args.out}")
     if args.json:
         with open(args.json, "w") as f:
-            json.dump({"args": vars(args), "summary": summary, "rows": rows}, f, indent=2)
+            json.dump({"args": vars(args), "summary": summary, "rows": rows}, f, indent=2, default=str)
 
 
 if __name__ == "__main__":

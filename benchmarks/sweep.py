@@ -60,7 +60,6 @@ if __package__ in (None, ""):  # run as a file: the repository root on the path,
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from benchmarks import common  # noqa: E402
-from lerobot_prefflow.policies.prefflow.configuration_prefflow import PrefflowConfig  # noqa: E402
 
 GRID_DEFAULTS = {
     "description": "", "policies": {"policy": None}, "workdir": None, "task": "usb", "split": "deploy",
@@ -323,6 +322,7 @@ def run_cells(grid: dict, cells: list[dict], paths: dict[str, Path], out: Path) 
     from lerobot_prefflow.experiments.pipeline import deploy_fingerprint, mean_grad_norm_per_flow_step
     from lerobot_prefflow.experiments.stages import StageResult, run_stage
     from lerobot_prefflow.experiments.stats import wilson_interval
+    from lerobot_prefflow.policies.prefflow.configuration_prefflow import PrefflowConfig
     from lerobot_prefflow.sim.evaluation import evaluate_batched
     from lerobot_prefflow.sim.seeds import episode_seeds
     from lerobot_prefflow.sim.takeovers import LeRobotPolicyAdapter, env_config_for
