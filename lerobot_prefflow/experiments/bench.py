@@ -1,8 +1,10 @@
 """`prefflow-bench`: the simulated reproduction of the paper, end to end (or up to one stage), resumably.
 
 Every stage caches its output under the workdir and is skipped when its inputs are unchanged; rerunning after an
-interruption resumes where it stopped. `run_benchmark` builds the tasks (in worker processes with `jobs` > 1, see
-`parallel.py`), runs each task's protocol (`protocol.py`), records the invocation's wall time and writes the report.
+interruption resumes where it stopped. A finished task's results are also recorded beside the report
+(`task_records.py`), so a rerun whose workdir is gone rebuilds only the tasks without a record. `run_benchmark`
+builds the tasks (in worker processes with `jobs` > 1, see `parallel.py`), runs each task's protocol
+(`protocol.py`), records the invocation's wall time and writes the report.
 """
 
 from __future__ import annotations
@@ -23,6 +25,7 @@ from .report import code_version, machine_description, write_report
 from .simulators import benchmark_class
 from .stages import STAGE_FILE
 from .stats import wilson_interval
+from .task_records import RECORDS, load_task_record, save_task_record
 
 STAGES = ("demos", "base", "takeovers", "pairs", "scorers", "baselines", "evaluations", "report")
 logger = logging.getLogger("prefflow-bench")
@@ -59,7 +62,9 @@ def aggregate(preset: Preset, per_task: dict[str, dict]) -> dict:
         for key, norms in res.get("grad_norms", {}).items():
             if key in ("prefflow", "no_cap@fixed", "no_zero@fixed", "pref_only@fixed"):
                 grad.setdefault(key, {})[task] = norms
-    first = per_task[tasks[0]]
+    # Latency is measured once, on the first task whose record has it (a worker's record has none).
+    latency_task = next((t for t in tasks if per_task[t].get("latency")), tasks[0])
+    first = per_task[latency_task]
     return {
         "preset": preset.to_dict(), "tasks": tasks, "machine": machine_description(), "code": code_version(),
         "methods": methods,
@@ -71,7 +76,7 @@ def aggregate(preset: Preset, per_task: dict[str, dict]) -> dict:
         "tuning": {t: per_task[t].get("tuning") for t in tasks},
         "posthoc_lambda": {t: per_task[t].get("posthoc_lambda") for t in tasks},
         "data_curve": {"sizes": sizes, "mean_success": curve}, "grad_norms": grad,
-        "latency": first.get("latency", {}), "latency_task": tasks[0],
+        "latency": first.get("latency", {}), "latency_task": latency_task,
         "videos": [v for t in tasks for v in per_task[t].get("videos", [])],
         "data": {t: per_task[t].get("data", {}) for t in tasks},
         "shipped_bases": {t: per_task[t]["shipped_base"] for t in tasks if "shipped_base" in per_task[t]},
@@ -108,17 +113,34 @@ def run_benchmark(preset: Preset, workdir: Path, docs: Path, *, stage: str = "re
     previous_handler = signal.signal(signal.SIGTERM, exit_on_signal)  # `kill` ends the run via `finally`
     finished = False
     try:
+        # Tasks whose results a finished run recorded beside the report are not rebuilt (their workdir may be gone).
+        # A forced stage rebuilds its task and replaces the record (else the next run would read the old results).
+        records_dir = docs if until == "evaluations" else None
+        recorded = {t: r for t in preset.tasks
+                    if records_dir and not force and (r := load_task_record(docs, preset, t))}
+        if recorded and console is not None:
+            console.print(f"recorded:  {', '.join(recorded)} (results in {docs / RECORDS}; not rebuilt — delete a "
+                          "task's record to rebuild it)")
+        to_build = [t for t in preset.tasks if t not in recorded]
         built_by_workers: dict[str, dict] = {}
-        if jobs > 1:
-            built_by_workers = build_tasks_in_parallel(preset, workdir, force, until, jobs, quiet=console is not None)
+        if jobs > 1 and to_build:
+            built_by_workers = build_tasks_in_parallel(preset, workdir, force, until, min(jobs, len(to_build)),
+                                                       quiet=console is not None, tasks=to_build, docs=records_dir)
             force = ()  # the workers rebuilt the forced stages; below every stage is read from its cache
         # After workers (who reported their stages), every stage is read from the cache silently.
         bench = benchmark_class(preset)(preset, workdir, force=force, console=None if jobs > 1 else console)
         per_task = {}
         with logged():
             for task in preset.tasks:
+                if task in recorded:
+                    per_task[task] = recorded[task]["result"]
+                    bench.stage_seconds.update(recorded[task]["stage_seconds"])
+                    continue
                 logger.info("=== task %s ===", task)
                 per_task[task] = run_task(bench, task, until)
+                if records_dir is not None:
+                    save_task_record(docs, preset, task, per_task[task],
+                                     {**bench.stage_seconds, **built_by_workers}, workdir)
         for path, record in built_by_workers.items():
             bench.stage_seconds[path] = record
         finished = True
@@ -136,12 +158,18 @@ def run_benchmark(preset: Preset, workdir: Path, docs: Path, *, stage: str = "re
         logger.info("stopped after stage %s; outputs in %s", stage, workdir)
         return None
     results = aggregate(preset, per_task)
+    results["task_records"] = {  # which commit produced each task's numbers
+        t: {"reused": t in recorded, **(recorded[t]["code"] if t in recorded else code_version())}
+        for t in preset.tasks}
     results["compute"] = compute_summary(bench.stage_seconds)
     results["compute"]["invocations"] = [i for i in invocations  # the ones that cost time
                                          if i["stages_built"] or not i.get("finished", True)]
     (docs / "videos").mkdir(parents=True, exist_ok=True)
     copied = []
     for video in results["videos"]:  # small mp4s, kept beside the results so they can be committed
+        if not Path(video).is_absolute():  # a task record's, copied there when it was written
+            copied.append(video)
+            continue
         target = docs / "videos" / Path(video).name
         shutil.copy(video, target)
         copied.append(target.relative_to(docs).as_posix())  # relative to the results folder

@@ -14,6 +14,7 @@ from .console import Console, output_to
 from .presets import Preset
 from .protocol import run_task
 from .simulators import benchmark_class
+from .task_records import save_task_record
 
 logger = logging.getLogger("prefflow-bench")
 
@@ -46,8 +47,10 @@ def share_the_cores() -> int:
 
 
 def build_task_in_worker(preset: Preset, workdir: Path, force: tuple[str, ...], task: str, until: str,
-                         quiet: bool = False) -> dict:
-    """One task's stages in a `--jobs` worker process; the results stay in the stage caches.
+                         quiet: bool = False, docs: Path | None = None) -> dict:
+    """One task's stages in a `--jobs` worker process; the results stay in the stage caches, and with `docs` the
+    task's results are recorded there as soon as it finishes (`task_records.py`; the main process rewrites the record
+    with the latency it measures once every worker is done).
 
     Many stages are small ops that a second thread barely speeds up: on 2 cores, two 300-step scorer trainings at one
     thread each took 38.0 s side by side against 58.3 s one after the other at two threads
@@ -68,7 +71,9 @@ def build_task_in_worker(preset: Preset, workdir: Path, force: tuple[str, ...], 
         with output_to(Path(workdir) / task / "worker.log") if quiet else contextlib.nullcontext():
             bench = benchmark_class(preset)(preset, workdir, force=force, before_stage=share_the_cores,
                                             console=console)
-            run_task(bench, task, until, measure_latency_now=False)  # latency later, with the cores free
+            result = run_task(bench, task, until, measure_latency_now=False)  # latency later, with the cores free
+            if docs is not None:
+                save_task_record(docs, preset, task, result, bench.stage_seconds, workdir)
         if console is not None:
             console.finish()
     finally:
@@ -79,18 +84,20 @@ def build_task_in_worker(preset: Preset, workdir: Path, force: tuple[str, ...], 
 
 
 def build_tasks_in_parallel(preset: Preset, workdir: Path, force: tuple[str, ...], until: str, jobs: int,
-                            quiet: bool = False) -> dict:
-    """Build every task's stages in `jobs` worker processes (a task per worker at a time); returns what they built."""
+                            quiet: bool = False, tasks: list[str] | None = None, docs: Path | None = None) -> dict:
+    """Build the stages of `tasks` (default: the preset's) in `jobs` worker processes (a task per worker at a time),
+    recording each finished task's results in `docs` when given; returns what they built."""
+    tasks = list(preset.tasks) if tasks is None else tasks
     context = multiprocessing.get_context("spawn")
     running = context.Value("i", 0)
     logger.info("building %d tasks in %d worker processes, the cores shared among the tasks running",
-                len(preset.tasks), jobs)
+                len(tasks), jobs)
     built: dict[str, dict] = {}
     failures = []
     with ProcessPoolExecutor(max_workers=jobs, mp_context=context, initializer=init_worker,
                              initargs=(running,)) as pool:
-        futures = {pool.submit(build_task_in_worker, preset, workdir, force, task, until, quiet): task
-                   for task in preset.tasks}
+        futures = {pool.submit(build_task_in_worker, preset, workdir, force, task, until, quiet, docs): task
+                   for task in tasks}
         try:
             for future in as_completed(futures):
                 try:
