@@ -22,15 +22,7 @@ from lerobot_prefflow.metaworld.configuration import PrefFlowMetaworldEnvConfig
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def metaworld_usable() -> bool:
-    try:
-        mw.check_installed()
-    except (ImportError, RuntimeError):
-        return False
-    return True
-
-
-HAVE_METAWORLD = metaworld_usable()
+HAVE_METAWORLD = mw.is_installed()
 needs_metaworld = pytest.mark.skipif(
     not HAVE_METAWORLD, reason="Meta-World (the [metaworld] extra, with its pinned MuJoCo) is not installed in this "
                                "venv: PREFFLOW_EXTRAS=sim,bench,test,metaworld bash scripts/setup_env.sh")

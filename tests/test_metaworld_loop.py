@@ -26,14 +26,6 @@ TOY = ["--set=demos=2", "--set=base_steps=4", "--set=base_batch=4", "--set=takeo
        "--set=episode_length=60", "--set=eval_batch_size=1"]
 
 
-def metaworld_usable() -> bool:
-    try:
-        mw.check_installed()
-    except (ImportError, RuntimeError):
-        return False
-    return True
-
-
 def test_bad_tasks_and_a_missing_extra_are_refused_before_any_work(tmp_path, capsys):
     workdir = tmp_path / "work"
     with pytest.raises(SystemExit) as exit_:
@@ -44,7 +36,7 @@ def test_bad_tasks_and_a_missing_extra_are_refused_before_any_work(tmp_path, cap
     with pytest.raises(SystemExit):  # an insertion task is no Meta-World task, and the reverse
         prefflow_bench.main(["--preset=quick", "--tasks=assembly-v3", f"--workdir={workdir}"])
     assert "unknown task; choose from ethernet" in capsys.readouterr().err
-    if not metaworld_usable():  # this venv has no Meta-World (or a MuJoCo it cannot build on): the fix is named
+    if not mw.is_installed():  # this venv has no Meta-World (or a MuJoCo it cannot build on): the fix is named
         with pytest.raises(SystemExit):
             prefflow_bench.main(["--preset=metaworld", "--tasks=assembly-v3", f"--workdir={workdir}"])
         assert "pip install -e '.[metaworld]'" in capsys.readouterr().err
@@ -52,7 +44,7 @@ def test_bad_tasks_and_a_missing_extra_are_refused_before_any_work(tmp_path, cap
 
 
 @pytest.mark.slow
-@pytest.mark.skipif(not metaworld_usable(), reason="needs the [metaworld] extra "
+@pytest.mark.skipif(not mw.is_installed(), reason="needs the [metaworld] extra "
                     "(PREFFLOW_EXTRAS=sim,bench,test,metaworld bash scripts/setup_env.sh)")
 def test_the_loop_runs_end_to_end_on_a_meta_world_task(tmp_path):
     work = tmp_path / "work"

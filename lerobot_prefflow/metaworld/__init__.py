@@ -86,6 +86,15 @@ def check_installed() -> None:
         raise RuntimeError(problem)
 
 
+def is_installed() -> bool:
+    """`check_installed` as a yes/no, for code (and tests) that skip Meta-World when it is absent."""
+    try:
+        check_installed()
+    except (ImportError, RuntimeError):
+        return False
+    return True
+
+
 def version_problem(metaworld_version: str, mujoco_version: str) -> str | None:
     """Why this Meta-World cannot build its envs on this MuJoCo, with the fix; None when it can."""
     major_minor = tuple(int(p) for p in mujoco_version.split(".")[:2] if p.isdigit())
@@ -104,5 +113,5 @@ def _register() -> None:
 _register()
 
 __all__ = ["DEFAULT_OFFSCREEN_SAMPLES", "DEFAULT_SHADOW_SIZE", "EXTRA_INSTALL", "GYM_ID", "MAX_EPISODE_STEPS",
-           "MAX_IMAGE_SIZE", "MUJOCO_PIN", "canonical_task", "check_installed",
+           "MAX_IMAGE_SIZE", "MUJOCO_PIN", "canonical_task", "check_installed", "is_installed",
            "task_description", "tasks", "version_problem"]
