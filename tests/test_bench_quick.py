@@ -103,6 +103,11 @@ def test_the_report_has_both_intervals_and_names_the_shipped_base(quick_run):
     assert frozen_row.count("[") == 1 and guided_row.count("[") == 1  # success % [95 % interval]
     assert provenance("usb")["sha256"][:16] in md and "shipped with the package" in md
     assert len(results["videos"]) == 2 and all((docs / v).is_file() for v in results["videos"])
+    # the task's results are recorded beside the report, naming the commit that made them
+    record = json.loads((docs / "tasks" / "usb.json").read_text())
+    assert record["result"]["methods"] == {m: results["methods"][m]["usb"] for m in results["methods"]}
+    commit = results["task_records"]["usb"]["git_commit"]
+    assert results["task_records"]["usb"]["reused"] is False and f"usb `{commit[:10]}" in md
 
 
 def test_rerun_is_fully_cached(quick_run, tmp_path):

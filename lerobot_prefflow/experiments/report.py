@@ -105,6 +105,12 @@ def write_report(results: dict, out_md: Path, out_json: Path, figures_dir: Path,
           f"λ chosen on {results['preset']['val_episodes']} validation episodes per task from "
           f"{list(results['preset']['guidance_grid'])}.  ",
           "Cells: success % [95 % Wilson interval]; Mean is the arithmetic mean over tasks.", ""]
+    commits = {t: (rec.get("git_commit") or "?")[:10] + (" (dirty)" if rec.get("git_dirty") else "")
+               for t, rec in (results.get("task_records") or {}).items()}
+    if commits:  # each task's numbers name the code that made them (a task read from its record may be older)
+        md += ["Code per task: " + ", ".join(f"{t} `{c}`" + (" (recorded earlier)" if
+                                                            results["task_records"][t].get("reused") else "")
+                                             for t, c in commits.items()) + "  ", ""]
     if results["preset"]["name"] == "toy":
         md += ["> The toy preset checks that every stage runs; its toy sizes make the numbers meaningless.", ""]
     for t, base in results.get("shipped_bases", {}).items():  # a base that this run did not train
