@@ -32,8 +32,8 @@ def _mm(x: np.ndarray) -> str:
 def sensitivity(policy_path: str) -> None:
     import torch
 
-    from lerobot_prefflow.sim.recording import make_env
-    from lerobot_prefflow.sim.takeovers import LeRobotPolicyAdapter, env_config_for
+    from lerobot_prefflow.rollout.policy import LeRobotPolicyAdapter, env_config_for
+    from lerobot_prefflow.sim import make_env
 
     env = make_env("usb", "demo", 64, 300)
     adapter = LeRobotPolicyAdapter(policy_path, env_config_for("usb", "demo", 64, 300))

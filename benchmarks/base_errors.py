@@ -26,8 +26,9 @@ def main() -> None:
     args = parser.parse_args()
     check_sim_args(parser, args)
 
+    from lerobot_prefflow.rollout.episodes import run_takeover_episode
+    from lerobot_prefflow.rollout.gate import GateConfig
     from lerobot_prefflow.sim.seeds import episode_seeds
-    from lerobot_prefflow.sim.takeovers import GateConfig, run_takeover_episode
 
     env, policy = open_sim_policy(args)
     print("| seed | success | lateral mm | yaw ° | depth mm | misalignment mm |\n|---|---|---|---|---|---|")

@@ -195,7 +195,7 @@ def check_sim_args(parser, args) -> None:
 def sim_policy(args, **overrides):
     """The policy of `add_sim_policy_args`' arguments, run as lerobot-eval runs it, with config `overrides`
     (`--flow-steps` sets `num_inference_steps` unless an override does)."""
-    from lerobot_prefflow.sim.takeovers import LeRobotPolicyAdapter, env_config_for
+    from lerobot_prefflow.rollout.policy import LeRobotPolicyAdapter, env_config_for
 
     if args.flow_steps is not None:
         overrides.setdefault("num_inference_steps", args.flow_steps)
@@ -205,7 +205,7 @@ def sim_policy(args, **overrides):
 
 def open_sim_policy(args, **overrides):
     """(env, policy) for `add_sim_policy_args`' arguments; see `sim_policy`."""
-    from lerobot_prefflow.sim.recording import make_env
+    from lerobot_prefflow.sim import make_env
 
     return make_env(args.task, args.split, 64, args.episode_length), sim_policy(args, **overrides)
 

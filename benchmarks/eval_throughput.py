@@ -1,4 +1,4 @@
-"""Simulated evaluation: episodes/s one at a time (`takeovers.evaluate`) against batched waves (`evaluate_batched`).
+"""Simulated evaluation: episodes/s one at a time (`evaluation.evaluate`) against batched waves (`evaluate_batched`).
 
     python benchmarks/eval_throughput.py --model <checkpoint dir> [--task charger] [--episodes 20]
         [--batch-sizes 5,10] [--guidance-weight 0.5] [--mode guided]
@@ -33,10 +33,10 @@ def main() -> None:
     parser.add_argument("--json", default=None)
     args = parser.parse_args()
 
-    from lerobot_prefflow.sim.evaluation import evaluate_batched
-    from lerobot_prefflow.sim.recording import make_env
+    from lerobot_prefflow.rollout.evaluation import evaluate, evaluate_batched
+    from lerobot_prefflow.rollout.policy import LeRobotPolicyAdapter, env_config_for
+    from lerobot_prefflow.sim import make_env
     from lerobot_prefflow.sim.seeds import episode_seeds
-    from lerobot_prefflow.sim.takeovers import LeRobotPolicyAdapter, env_config_for, evaluate
 
     overrides = {name: value for name, value in (("inference_mode", args.mode),
                                                  ("guidance.weight", args.weight)) if value is not None}

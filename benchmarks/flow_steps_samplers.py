@@ -97,10 +97,10 @@ def main() -> None:
     if "dims_from_one_step" in args.variants and not args.dims:
         parser.error("--variants dims_from_one_step needs --dims (0 x, 1 y, 2 z, 3 yaw)")
 
-    from lerobot_prefflow.sim.evaluation import evaluate_batched
-    from lerobot_prefflow.sim.recording import make_env
+    from lerobot_prefflow.rollout.evaluation import evaluate_batched
+    from lerobot_prefflow.rollout.policy import LeRobotPolicyAdapter, env_config_for
+    from lerobot_prefflow.sim import make_env
     from lerobot_prefflow.sim.seeds import episode_seeds
-    from lerobot_prefflow.sim.takeovers import LeRobotPolicyAdapter, env_config_for
 
     seeds = episode_seeds("validation", args.episodes, args.seed_offset)
     rows = []

@@ -5,7 +5,7 @@
 
 Every cell of the grid (policy × split × detector-bias scale × flow steps × override dict) deploys its frozen
 checkpoint as `lerobot-eval` does (`LeRobotPolicyAdapter`, the overrides validated as `--policy.<field>=<value>`)
-and runs the same seeds in batched waves (`sim.evaluation.evaluate_batched`, each episode's flow noise from its
+and runs the same seeds in batched waves (`rollout.evaluation.evaluate_batched`, each episode's flow noise from its
 own seed, so rows are paired), the way `prefflow-bench` evaluates (`experiments.pipeline.Benchmark.evaluate`).
 Each cell's result is cached under `--out` as a stage (`experiments.stages.run_stage`: `cells/<cell>/result.json`
 and `stage.json` with the key of everything it depends on), so an interrupted sweep resumes and a finished cell is
@@ -277,7 +277,7 @@ def make_env(grid: dict, split: str, bias_scale, oracle_offset: bool):
     import gymnasium as gym
     import numpy as np
 
-    from lerobot_prefflow.sim.recording import make_env as make_sim_env
+    from lerobot_prefflow.sim import make_env as make_sim_env
     from lerobot_prefflow.sim.tasks import get_split
 
     class SweepEnv(gym.Wrapper):
@@ -323,9 +323,9 @@ def run_cells(grid: dict, cells: list[dict], paths: dict[str, Path], out: Path) 
     from lerobot_prefflow.experiments.stages import StageResult, run_stage
     from lerobot_prefflow.experiments.stats import wilson_interval
     from lerobot_prefflow.policies.prefflow.configuration_prefflow import PrefflowConfig
-    from lerobot_prefflow.sim.evaluation import evaluate_batched
+    from lerobot_prefflow.rollout.evaluation import evaluate_batched
+    from lerobot_prefflow.rollout.policy import LeRobotPolicyAdapter, env_config_for
     from lerobot_prefflow.sim.seeds import episode_seeds
-    from lerobot_prefflow.sim.takeovers import LeRobotPolicyAdapter, env_config_for
     from lerobot_prefflow.sim.tasks import get_split
 
     task = grid["task"]

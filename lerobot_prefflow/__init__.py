@@ -29,8 +29,8 @@ from .policies.prefflow import processor_prefflow as _prefflow_processors  # noq
 from .policies.flowdagger import FlowDAggerConfig
 from .policies.qgf import QGFConfig
 from .policies.prefflow_temporal import PrefflowTemporalConfig
-from .sim import config_robot as _sim_robot  # noqa: F401  (registers --robot.type=prefflow_sim)
-from .sim import config_teleop as _sim_teleop  # noqa: F401  (registers --teleop.type=prefflow_scripted)
+from .sim.lerobot_robot import config_robot as _sim_robot  # noqa: F401  (registers --robot.type=prefflow_sim)
+from .sim.lerobot_robot import config_teleop as _sim_teleop  # noqa: F401  (registers --teleop.type=prefflow_scripted)
 from .sim import configuration as _sim_configuration  # noqa: F401  (registers the env type; no MuJoCo import)
 from .metaworld import configuration as _metaworld_configuration  # noqa: F401  (registers prefflow_metaworld)
 

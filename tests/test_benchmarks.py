@@ -140,8 +140,8 @@ def test_the_diagnostic_samplers_pi05_variant_is_the_adapters_own_chunk(sim_base
     import torch
 
     from benchmarks.flow_steps_samplers import VariantSampler
-    from lerobot_prefflow.sim.recording import make_env
-    from lerobot_prefflow.sim.takeovers import LeRobotPolicyAdapter, env_config_for
+    from lerobot_prefflow.rollout.policy import LeRobotPolicyAdapter, env_config_for
+    from lerobot_prefflow.sim import make_env
 
     adapter = LeRobotPolicyAdapter(sim_base, env_config_for("usb", "deploy", 64, 3),
                                    overrides={"num_inference_steps": 2})

@@ -99,7 +99,7 @@ def test_lerobot_eval_deploys_the_scorer_on_the_sim(trained_scorer, tmp_path):
 
 
 def test_lerobot_train_trains_pi05_small_on_sim_demos(tmp_path):
-    from lerobot_prefflow.sim.recording import record_demos
+    from lerobot_prefflow.rollout.recording import record_demos
 
     record_demos("usb", 2, tmp_path / "demos", repo_id="local/demos_usb")
     run([str(BIN / "lerobot-train"), "--policy.type=pi05_small", "--dataset.repo_id=local/demos_usb",
@@ -122,10 +122,11 @@ def test_batched_evaluation_reproduces_one_episode_at_a_time(trained_scorer, sim
     """A wave of episodes in one batched policy call gives each episode the actions it gets alone."""
     import numpy as np
 
-    from lerobot_prefflow.sim.evaluation import evaluate_batched, run_episode_wave
-    from lerobot_prefflow.sim.recording import make_env
-    from lerobot_prefflow.sim.takeovers import (GateConfig, LeRobotPolicyAdapter, env_config_for,
-                                                run_takeover_episode)
+    from lerobot_prefflow.rollout.episodes import run_episode_wave, run_takeover_episode
+    from lerobot_prefflow.rollout.evaluation import evaluate_batched
+    from lerobot_prefflow.rollout.gate import GateConfig
+    from lerobot_prefflow.rollout.policy import LeRobotPolicyAdapter, env_config_for
+    from lerobot_prefflow.sim import make_env
 
     length, seeds = 12, [3, 7, 11]
     # "pi05": LeRobot's own PI05Policy, as the frozen base is deployed

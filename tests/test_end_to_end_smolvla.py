@@ -40,7 +40,7 @@ def test_prefflow_trains_over_smolvla_and_deploys_on_the_sim(smolvla_base, tmp_p
 
 
 def test_lerobot_train_trains_smolvla_small_into_a_prefflow_base(tmp_path):
-    from lerobot_prefflow.sim.recording import record_demos
+    from lerobot_prefflow.rollout.recording import record_demos
 
     from .conftest import make_policy
 

@@ -193,7 +193,7 @@ def test_lerobot_train_trains_flowdagger_on_pairs(base_dir, pairs_dir, tmp_path)
 def test_the_sim_adapter_draws_the_noise_the_policy_samples_from(policy):
     """Batched sim evaluation draws each episode's ε itself: for FlowDAgger it must have the base's padded shape
     (the config has no chunk_size of its own), as the base's own `sample_noise` gives."""
-    from lerobot_prefflow.sim.takeovers import LeRobotPolicyAdapter
+    from lerobot_prefflow.rollout.policy import LeRobotPolicyAdapter
 
     adapter = LeRobotPolicyAdapter.__new__(LeRobotPolicyAdapter)  # only the policy matters for the noise's shape
     adapter.policy = policy

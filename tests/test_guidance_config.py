@@ -104,7 +104,7 @@ def test_prefflow_tune_writes_the_nested_form_into_an_older_checkpoint(checkpoin
 
 
 def test_old_flat_flags_are_refused_naming_the_new_ones():
-    from lerobot_prefflow.sim.takeovers import cli_overrides
+    from lerobot_prefflow.rollout.policy import cli_overrides
 
     message = renamed_flags_error(["--policy.path=x", "--policy.guidance_weight=2", "--policy.max_guidance_norm",
                                    "0.5", "--policy.guidance.schedule=ramp"])

@@ -98,7 +98,7 @@ LAYERS = [
     {"base", "guidance"},
     {"data", "hub", "tuning"},
     {"policies"},
-    {"sim", "metaworld"},
+    {"sim", "metaworld", "rollout"},
     {"experiments"},
     {"scripts"},
 ]
@@ -223,12 +223,65 @@ def test_the_simulator_without_mujoco_says_which_extra_to_install():
     script = """
 import sys
 sys.modules["mujoco"] = None
-from lerobot_prefflow.sim.recording import make_env
+from lerobot_prefflow.sim import make_env
 make_env("usb")
 """
     proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300)
     assert proc.returncode != 0
     assert "pip install 'lerobot_policy_prefflow[sim]'" in proc.stderr
+
+
+# Issue 32 moved the rollout harness out of `sim` into `rollout`, and the LeRobot robot and teleoperator into
+# `sim/lerobot_robot`. The old modules stay, as re-exports only, so that scripts and configs naming them keep working.
+OLD_PATHS = {
+    "takeovers": "CORRECTION_EXPERT_PARAMS GateConfig TakeoverGate EpisodeStats Policy run_takeover_episode summarize "
+                 "BiasedScriptedPolicy LeRobotPolicyAdapter cli_overrides env_config_for record_takeovers evaluate "
+                 "evaluate_expert",
+    "evaluation": "run_episode_wave evaluate_batched",
+    "recording": "CAMERAS INTERVENTION_KEY dataset_features obs_to_frame default_repo_id atomic_dataset make_env "
+                 "record_demos tile save_video expert_video",
+    "config_robot": "ROBOT_TYPE DEFAULT_SIM_ID SIM_CAMERAS PrefflowSimRobotConfig",
+    "config_teleop": "TELEOP_TYPE PrefflowScriptedTeleopConfig",
+    "robot": "ACTION_KEYS STATE_KEYS EpisodeResults PrefflowSimRobot seed_policy_noise",
+    "teleop": "PrefflowScriptedTeleop",
+    "link": "HUMAN_FILE KEYBOARD_FILE JsonlTail JsonlWriter read_all",
+    "session": "SessionObserver SessionTally EpisodeState SimSession get_session release_session",
+    "human": "MODES ENGAGED_ALIGN_SLACK ScriptedHuman",
+    "keyboard_driver": "check_command drive main",
+}
+
+
+@pytest.mark.parametrize("old", sorted(OLD_PATHS))
+def test_the_old_sim_paths_re_export_the_moved_names(old):
+    import importlib
+
+    module = importlib.import_module(f"lerobot_prefflow.sim.{old}")
+    tree = ast.parse((PACKAGE / "sim" / f"{old}.py").read_text())
+    assert not [n for n in ast.walk(tree) if isinstance(n, ast.FunctionDef | ast.ClassDef)]  # nothing defined here
+    for name in OLD_PATHS[old].split():
+        value = getattr(module, name)
+        if isinstance(value, type) or callable(value) and hasattr(value, "__code__"):  # the new module's very object
+            home = value.__module__
+            assert home.startswith(("lerobot_prefflow.rollout.", "lerobot_prefflow.sim.lerobot_robot.")) or (
+                home == "lerobot_prefflow.sim"), (name, home)
+            assert getattr(importlib.import_module(home), name) is value
+
+
+def test_the_old_keyboard_driver_file_still_runs_without_importing_the_package():
+    path = str(PACKAGE / "sim" / "keyboard_driver.py")
+    script = f"""
+import runpy, sys
+sys.path.insert(0, {str(PACKAGE / "sim")!r})  # as `python {path}` sets it
+sys.argv = [{path!r}]
+try:
+    runpy.run_path({path!r}, run_name="__main__")
+except SystemExit as stop:
+    print(stop.code)  # no `--`: the driver's usage
+print("package imported:", "lerobot_prefflow" in sys.modules)
+"""
+    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "The scripted human's fingers and ears" in proc.stdout and "package imported: False" in proc.stdout
 
 
 def test_the_wheel_carries_cards_configs_shipped_bases_and_entry_points(tmp_path):

@@ -48,7 +48,7 @@ def run(cmd: list[str], cwd: Path, timeout: int = 600) -> subprocess.CompletedPr
 
 def drive(cmd: list[str], work: Path, **kwargs) -> dict:
     """LeRobot's CLI under the keyboard driver (in this process; the CLI is its pty child)."""
-    from lerobot_prefflow.sim.keyboard_driver import drive as _drive
+    from lerobot_prefflow.sim.lerobot_robot.keyboard_driver import drive as _drive
 
     result = _drive(cmd, log=work / "terminal.log", env=cli_env(work / "lerobot_home"), **kwargs)
     log = (work / "terminal.log").read_text(errors="replace")
@@ -90,7 +90,7 @@ def true_runs(flags: np.ndarray) -> list[int]:
 
 
 def link_messages(work: Path, name: str = "human.jsonl") -> list[dict]:
-    from lerobot_prefflow.sim.link import read_all
+    from lerobot_prefflow.sim.lerobot_robot.link import read_all
 
     return read_all(work / "link" / name)
 
@@ -104,8 +104,8 @@ def devices(tmp_path):
     from lerobot.robots import make_robot_from_config
     from lerobot.teleoperators import make_teleoperator_from_config
 
-    from lerobot_prefflow.sim.config_robot import PrefflowSimRobotConfig
-    from lerobot_prefflow.sim.config_teleop import PrefflowScriptedTeleopConfig
+    from lerobot_prefflow.sim.lerobot_robot.config_robot import PrefflowSimRobotConfig
+    from lerobot_prefflow.sim.lerobot_robot.config_teleop import PrefflowScriptedTeleopConfig
 
     made = []
 
@@ -129,8 +129,8 @@ def devices(tmp_path):
 
 
 def test_lerobots_factories_build_the_plugins_and_rollout_keeps_every_feature(devices):
-    from lerobot_prefflow.sim.robot import PrefflowSimRobot
-    from lerobot_prefflow.sim.teleop import PrefflowScriptedTeleop
+    from lerobot_prefflow.sim.lerobot_robot.robot import PrefflowSimRobot
+    from lerobot_prefflow.sim.lerobot_robot.teleop import PrefflowScriptedTeleop
 
     robot, teleop = devices({}, {})
     assert isinstance(robot, PrefflowSimRobot) and isinstance(teleop, PrefflowScriptedTeleop)
@@ -196,7 +196,7 @@ def test_the_robot_ends_with_one_summary_line(devices, caplog):
     for _ in range(13):  # two episodes of 5 steps + 1 held, then one step of the third
         robot.get_observation()
         robot.send_action(teleop.get_action())
-    with caplog.at_level(logging.INFO, logger="lerobot_prefflow.sim.robot"):
+    with caplog.at_level(logging.INFO, logger="lerobot_prefflow.sim.lerobot_robot.robot"):
         robot.disconnect()
     lines = [r.getMessage() for r in caplog.records if "takeover frames" in r.getMessage()]
     assert len(lines) == 1 and lines[0].endswith(": 2 episodes, 0 successes, 0 takeovers, 0 takeover frames")
@@ -248,7 +248,7 @@ def test_each_episode_seeds_the_policys_noise_with_its_own_seed(devices, seeded)
 def test_a_teleop_without_its_robot_says_how_to_pair_them(tmp_path):
     from lerobot.teleoperators import make_teleoperator_from_config
 
-    from lerobot_prefflow.sim.config_teleop import PrefflowScriptedTeleopConfig
+    from lerobot_prefflow.sim.lerobot_robot.config_teleop import PrefflowScriptedTeleopConfig
 
     teleop = make_teleoperator_from_config(PrefflowScriptedTeleopConfig(sim_id="nobody", calibration_dir=tmp_path))
     teleop.connect()
@@ -260,8 +260,8 @@ def test_a_teleop_without_its_robot_says_how_to_pair_them(tmp_path):
 
 
 def test_configs_refuse_bad_values_with_the_fix():
-    from lerobot_prefflow.sim.config_robot import PrefflowSimRobotConfig
-    from lerobot_prefflow.sim.config_teleop import PrefflowScriptedTeleopConfig
+    from lerobot_prefflow.sim.lerobot_robot.config_robot import PrefflowSimRobotConfig
+    from lerobot_prefflow.sim.lerobot_robot.config_teleop import PrefflowScriptedTeleopConfig
 
     with pytest.raises(ValueError, match="one of ethernet, usb, sata, charger"):
         PrefflowSimRobotConfig(task="hdmi")
@@ -272,7 +272,7 @@ def test_configs_refuse_bad_values_with_the_fix():
 
 
 def test_the_driver_refuses_commands_it_cannot_drive():
-    from lerobot_prefflow.sim.keyboard_driver import check_command
+    from lerobot_prefflow.sim.lerobot_robot.keyboard_driver import check_command
 
     base = ["lerobot-rollout", "--teleop.type=prefflow_scripted", "--teleop.mode=takeover", "--teleop.link_dir=x"]
     assert check_command([*base, "--strategy.type=dagger"]) == ("dagger", Path("x"))
@@ -287,7 +287,7 @@ def test_the_driver_refuses_commands_it_cannot_drive():
 
 def test_the_driver_says_how_to_resume_or_remove_an_earlier_runs_dataset(tmp_path):
     """A failed rollout leaves its dataset folder; LeRobot's rerun would die on a bare FileExistsError."""
-    from lerobot_prefflow.sim.keyboard_driver import check_command
+    from lerobot_prefflow.sim.lerobot_robot.keyboard_driver import check_command
 
     root = tmp_path / "rollout_usb"
     (root / "meta").mkdir(parents=True)

@@ -15,21 +15,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from lerobot_prefflow.rollout.dataset import INTERVENTION_KEY, dataset_features
+from lerobot_prefflow.rollout.episodes import run_takeover_episode
+from lerobot_prefflow.rollout.gate import GateConfig, TakeoverGate
+from lerobot_prefflow.rollout.recording import record_takeovers
+from lerobot_prefflow.rollout.scripted_policy import BiasedScriptedPolicy
+from lerobot_prefflow.rollout.video import save_video
 from lerobot_prefflow.scripts import prefflow_sim as cli
-from lerobot_prefflow.sim import seeds
-from lerobot_prefflow.sim.recording import (
-    INTERVENTION_KEY,
-    dataset_features,
-    make_env,
-    save_video,
-)
-from lerobot_prefflow.sim.takeovers import (
-    BiasedScriptedPolicy,
-    GateConfig,
-    TakeoverGate,
-    record_takeovers,
-    run_takeover_episode,
-)
+from lerobot_prefflow.sim import make_env, seeds
 from lerobot_prefflow.sim.tasks import TASK_SPECS
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")

@@ -57,7 +57,7 @@ def lerobot_eval_command(model: Path, task: str, preset, start_seed: int, n_epis
                          output_dir: Path, overrides: dict | None = None) -> list[str]:
     """The `lerobot-eval` command line of one evaluation; `overrides` are policy config fields
     (`{"guidance.weight": 0.5}` → `--policy.guidance.weight=0.5`)."""
-    from lerobot_prefflow.sim.takeovers import cli_overrides
+    from lerobot_prefflow.rollout.policy import cli_overrides
 
     overrides = overrides or {}
     controls = sorted(set(overrides) & set(CONTROL_KEYS))
@@ -111,8 +111,8 @@ class MetaworldBenchmark(Benchmark):
                   max_takeovers: int | None = None, seed_offset: int = 0, require_takeover: bool = True
                   ) -> StageResult:
         from lerobot_prefflow.metaworld.recording import record_takeovers
+        from lerobot_prefflow.rollout.policy import LeRobotPolicyAdapter
         from lerobot_prefflow.sim.seeds import episode_seeds
-        from lerobot_prefflow.sim.takeovers import LeRobotPolicyAdapter
 
         if max_takeovers is not None:  # QGF's failed rollouts: not part of the Meta-World protocol
             raise ValueError("Meta-World takeovers have no max_takeovers (QGF's rollouts); set baselines=false")

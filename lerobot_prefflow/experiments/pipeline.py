@@ -113,7 +113,7 @@ class Benchmark:
     # 1. ---------------------------------------------------------------------------------------------------
     def demos(self, task: str, n_episodes: int | None = None, name: str = "demos", seed_offset: int = 0) -> StageResult:
         """Expert demos of `task`; `name` / `seed_offset` for another set (e.g. the held-out pairs' anchors)."""
-        from lerobot_prefflow.sim.recording import record_demos
+        from lerobot_prefflow.rollout.recording import record_demos
 
         p, n = self.preset, n_episodes or self.preset.demos
         inputs = {"task": task, "demos": n, "image_size": p.image_size, "episode_length": p.episode_length,
@@ -168,14 +168,10 @@ class Benchmark:
     def takeovers(self, task: str, base: StageResult, n_episodes: int | None = None, name: str = "takeovers",
                   max_takeovers: int | None = None, seed_offset: int = 0, require_takeover: bool = True
                   ) -> StageResult:
-        from lerobot_prefflow.sim.recording import make_env
-        from lerobot_prefflow.sim.takeovers import (
-            CORRECTION_EXPERT_PARAMS,
-            GateConfig,
-            LeRobotPolicyAdapter,
-            env_config_for,
-            record_takeovers,
-        )
+        from lerobot_prefflow.rollout.gate import CORRECTION_EXPERT_PARAMS, GateConfig
+        from lerobot_prefflow.rollout.policy import LeRobotPolicyAdapter, env_config_for
+        from lerobot_prefflow.rollout.recording import record_takeovers
+        from lerobot_prefflow.sim import make_env
 
         p = self.preset
         n = n_episodes or p.takeover_episodes
@@ -415,10 +411,10 @@ class Benchmark:
                  overrides: dict | None = None, checkpoint: str = "model") -> StageResult:
         """Success on `n_episodes` seeds of `purpose` (validation or evaluation) with config `overrides`;
         `checkpoint`: which of the stage's checkpoints (e.g. Intervention BC's `model_<steps>`)."""
-        from lerobot_prefflow.sim.evaluation import evaluate_batched
-        from lerobot_prefflow.sim.recording import make_env
+        from lerobot_prefflow.rollout.evaluation import evaluate_batched
+        from lerobot_prefflow.rollout.policy import LeRobotPolicyAdapter, env_config_for
+        from lerobot_prefflow.sim import make_env
         from lerobot_prefflow.sim.seeds import episode_seeds
-        from lerobot_prefflow.sim.takeovers import LeRobotPolicyAdapter, env_config_for
 
         from .controls import split_controls
 

@@ -37,7 +37,7 @@ class Preset:
     # default. The 1-step benchmark of docs/results.md §2e–§0e predates the base fix of docs/flow_steps_base.md
     # (`max_action_dim` 4): with the padded dims' untrained velocity the sim base failed at 10 steps.
     flow_steps: int = 10
-    # Evaluation episodes stepped together, one batched policy call per chunk (sim/evaluation.py): each episode
+    # Evaluation episodes stepped together, one batched policy call per chunk (rollout/evaluation.py): each episode
     # keeps its own noise seed, so outcomes match one-at-a-time evaluation; 2.8x faster at 10 on 2 cores.
     eval_batch_size: int = 10
     # The sim splits the demos and the deployment (takeovers, evaluations) come from; `deploy_cells`: sim v4's

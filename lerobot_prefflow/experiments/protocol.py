@@ -243,8 +243,8 @@ def measure_latency(bench: Benchmark, task: str, scorer, lam: float) -> dict:
 
     from lerobot.envs import preprocess_observation
 
-    from lerobot_prefflow.sim.recording import make_env
-    from lerobot_prefflow.sim.takeovers import LeRobotPolicyAdapter, env_config_for
+    from lerobot_prefflow.rollout.policy import LeRobotPolicyAdapter, env_config_for
+    from lerobot_prefflow.sim import make_env
 
     p = bench.preset
     env_cfg = env_config_for(task, p.deploy_split, p.image_size, p.episode_length)
@@ -278,9 +278,12 @@ def measure_latency(bench: Benchmark, task: str, scorer, lam: float) -> dict:
 
 def record_videos(bench: Benchmark, task: str, base, scorer, lam: float) -> list[str]:
     """Frozen and guided rollouts of the same evaluation seed, saved as mp4."""
-    from lerobot_prefflow.sim.recording import make_env, save_video, tile
+    from lerobot_prefflow.rollout.episodes import run_takeover_episode
+    from lerobot_prefflow.rollout.gate import GateConfig
+    from lerobot_prefflow.rollout.policy import LeRobotPolicyAdapter, env_config_for
+    from lerobot_prefflow.rollout.video import save_video, tile
+    from lerobot_prefflow.sim import make_env
     from lerobot_prefflow.sim.seeds import episode_seeds
-    from lerobot_prefflow.sim.takeovers import GateConfig, LeRobotPolicyAdapter, env_config_for, run_takeover_episode
 
     p = bench.preset
     out_dir = bench.workdir / "videos"

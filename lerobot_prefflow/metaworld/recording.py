@@ -4,8 +4,8 @@ The datasets have the features ``--env.type=prefflow_metaworld`` gives a policy 
 ``observation.state`` = ``agent_pos``, ``action``, with LeRobot's Meta-World names), so a base trained on the demos
 runs under ``lerobot-eval`` as it was trained. Takeover datasets add ``intervention`` = bool (1,), as
 ``lerobot-rollout --strategy.type=dagger`` records it and ``prefflow-pairs`` reads it. Both are written with the
-insertion sim's recorder (:func:`lerobot_prefflow.sim.recording.atomic_dataset`: LeRobot's own writer, in a temporary
-folder moved into place once finished).
+insertion sim's recorder (:func:`lerobot_prefflow.rollout.dataset.atomic_dataset`: LeRobot's own writer, in a
+temporary folder moved into place once finished).
 """
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from lerobot_prefflow.metaworld import canonical_task, task_description
-from lerobot_prefflow.sim.recording import INTERVENTION_KEY, atomic_dataset
+from lerobot_prefflow.rollout.dataset import INTERVENTION_KEY, atomic_dataset
 
 FPS = 80  # LeRobot's Meta-World rate (lerobot.sim.integrations.metaworld.sim_settings)
 ROBOT_TYPE = "sawyer"

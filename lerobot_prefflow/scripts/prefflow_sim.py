@@ -65,7 +65,8 @@ def _add_policy(p: argparse.ArgumentParser, required: bool) -> None:
 
 
 def _make_policy(args, env):
-    from lerobot_prefflow.sim.takeovers import BiasedScriptedPolicy, LeRobotPolicyAdapter, env_config_for
+    from lerobot_prefflow.rollout.policy import LeRobotPolicyAdapter, env_config_for
+    from lerobot_prefflow.rollout.scripted_policy import BiasedScriptedPolicy
 
     if args.scripted_policy_bias is not None:
         return BiasedScriptedPolicy(env, bias=args.scripted_policy_bias, seed=args.seed_offset)
@@ -80,7 +81,7 @@ def _make_policy(args, env):
 
 
 def cmd_demos(args) -> int:
-    from lerobot_prefflow.sim.recording import record_demos
+    from lerobot_prefflow.rollout.recording import record_demos
 
     try:
         summary = record_demos(args.task, args.episodes, args.root, repo_id=args.repo_id, split=args.split,
@@ -95,8 +96,8 @@ def cmd_demos(args) -> int:
 
 
 def cmd_takeovers(args) -> int:
-    from lerobot_prefflow.sim.recording import make_env
-    from lerobot_prefflow.sim.takeovers import record_takeovers
+    from lerobot_prefflow.rollout.recording import record_takeovers
+    from lerobot_prefflow.sim import make_env
 
     env = make_env(args.task, args.split, args.image_size, args.episode_length)
     try:
@@ -122,8 +123,8 @@ def cmd_takeovers(args) -> int:
 
 
 def cmd_evaluate(args) -> int:
-    from lerobot_prefflow.sim.recording import make_env
-    from lerobot_prefflow.sim.takeovers import evaluate
+    from lerobot_prefflow.rollout.evaluation import evaluate
+    from lerobot_prefflow.sim import make_env
 
     if args.batch_size < 1:
         sys.exit(f"error: --batch-size must be at least 1 (got {args.batch_size})")
@@ -135,7 +136,7 @@ def cmd_evaluate(args) -> int:
     try:
         policy = _make_policy(args, envs[0])
         if len(envs) > 1:
-            from lerobot_prefflow.sim.evaluation import evaluate_batched
+            from lerobot_prefflow.rollout.evaluation import evaluate_batched
             from lerobot_prefflow.sim.seeds import episode_seeds
 
             res = evaluate_batched(policy, args.task, episode_seeds(args.purpose, args.episodes, args.seed_offset),
@@ -153,7 +154,7 @@ def cmd_evaluate(args) -> int:
 
 
 def cmd_video(args) -> int:
-    from lerobot_prefflow.sim.recording import expert_video
+    from lerobot_prefflow.rollout.recording import expert_video
     from lerobot_prefflow.sim.seeds import seed_purpose
 
     r = expert_video(args.task, args.seed, args.out, split=args.split, image_size=args.image_size,
@@ -168,7 +169,7 @@ def cmd_video(args) -> int:
 
 
 def cmd_expert_eval(args) -> int:
-    from lerobot_prefflow.sim.takeovers import evaluate_expert
+    from lerobot_prefflow.rollout.evaluation import evaluate_expert
 
     tasks = TASKS if args.task == "all" else (args.task,)
     splits = SPLITS if args.split == "all" else (args.split,)
@@ -185,8 +186,8 @@ def cmd_expert_eval(args) -> int:
 
 
 def cmd_speed(args) -> int:
+    from lerobot_prefflow.sim import make_env
     from lerobot_prefflow.sim.expert import ScriptedExpert
-    from lerobot_prefflow.sim.recording import make_env
 
     env = make_env(args.task, "demo", args.image_size)
     base = env.unwrapped
@@ -212,8 +213,8 @@ def cmd_speed(args) -> int:
 def cmd_montage(args) -> int:
     from PIL import Image, ImageDraw
 
+    from lerobot_prefflow.rollout.dataset import CAMERAS
     from lerobot_prefflow.sim.env import PrefFlowInsertionEnv
-    from lerobot_prefflow.sim.recording import CAMERAS
 
     rows = []
     for task in TASKS:

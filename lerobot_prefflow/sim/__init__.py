@@ -1,8 +1,14 @@
 """Simulated precision-insertion benchmark (MuJoCo + gymnasium) for PreferenceFlow.
 
 Importing this package registers the gym ids ``lerobot_prefflow/<task>`` (task in ethernet, usb, sata,
-charger) without importing MuJoCo; the env module is loaded on ``gym.make``. The LeRobot ``EnvConfig``
-(``--env.type=prefflow_insertion``) lives in :mod:`lerobot_prefflow.sim.configuration`.
+charger) without importing MuJoCo; the env module is loaded on ``gym.make`` (:func:`make_env`). The LeRobot
+``EnvConfig`` (``--env.type=prefflow_insertion``) lives in :mod:`lerobot_prefflow.sim.configuration`.
+
+The env is this package's job: the scene, tasks and splits, the scripted expert, the seed ranges and the gym env.
+Beside it, :mod:`lerobot_prefflow.sim.lerobot_robot` is the same env as a LeRobot robot with a scripted
+teleoperator (``--robot.type=prefflow_sim``, ``--teleop.type=prefflow_scripted``), and the rollout harness (policy
+adapter, episode runners, takeover gate, evaluator, recorders) lives in :mod:`lerobot_prefflow.rollout`. The
+modules ``takeovers``, ``evaluation``, ``recording``, ``robot``, ``teleop``, ... here only re-export from there.
 """
 
 from __future__ import annotations
@@ -32,6 +38,15 @@ def gym_id(task: str) -> str:
     return f"{GYM_NAMESPACE}/{task}"
 
 
+def make_env(task: str, split: str = "demo", image_size: int = 64, episode_length: int | None = None,
+             observation_type: str = "pixels_agent_pos"):
+    """``gym.make`` of the registered env (TimeLimit included)."""
+    kwargs = {"split": split, "image_size": image_size, "observation_type": observation_type}
+    if episode_length is not None:
+        kwargs["max_episode_steps"] = episode_length
+    return gym.make(gym_id(task), **kwargs)
+
+
 def _register() -> None:
     for task in TASKS:
         if gym_id(task) not in gym.registry:
@@ -46,4 +61,4 @@ def _register() -> None:
 
 _register()
 
-__all__ = ["GYM_NAMESPACE", "DEFAULT_EPISODE_LENGTH", "SIM_VERSION", "SPLITS", "TASKS", "gym_id"]
+__all__ = ["GYM_NAMESPACE", "DEFAULT_EPISODE_LENGTH", "SIM_VERSION", "SPLITS", "TASKS", "gym_id", "make_env"]

@@ -10,7 +10,7 @@ lerobot-record and `lerobot-rollout --strategy.type=dagger` use it), in a child 
 * stopped with Ctrl-C (SIGINT), which lerobot-record turns into `finalize()` (its `finally`): the two saved
   episodes convert, and prefflow-pairs notes the third, recorded but never saved, as skipped.
 
-The sim's recorder (`sim/recording.atomic_dataset`, used by `prefflow-sim takeovers`) builds in a hidden sibling
+The sim's recorder (`rollout/dataset.atomic_dataset`, used by `prefflow-sim takeovers`) builds in a hidden sibling
 and moves the dataset into place only after `finalize()`: killed, it leaves no dataset, and the next recording
 removes the dead one's folder. See docs/reliability.md."""
 
@@ -74,7 +74,7 @@ try:
     record(ds)
     with contextlib.ExitStack() as stack:
         if sim_root:  # prefflow-sim's recorder, killed inside its `with`
-            from lerobot_prefflow.sim.recording import atomic_dataset
+            from lerobot_prefflow.rollout.dataset import atomic_dataset
             record(stack.enter_context(atomic_dataset(sim_root, "local/sim_takeovers", feats)))
         marker.write_text(str(os.getpid()))
         time.sleep(600)
@@ -186,7 +186,7 @@ def test_the_sims_recorder_killed_leaves_no_dataset_and_the_next_run_clears_it(r
     partial = recordings / f".sim_killed.partial-{pid}"
     assert partial.is_dir() and (partial / "meta" / "info.json").is_file()  # hidden, and named as unfinished
     from lerobot_prefflow.data.testing import robot_features
-    from lerobot_prefflow.sim.recording import atomic_dataset
+    from lerobot_prefflow.rollout.dataset import atomic_dataset
 
     import numpy as np
 
