@@ -14,12 +14,9 @@ multisampling 23-30). So ``shadow_size`` and ``offscreen_samples`` default to th
 
 from __future__ import annotations
 
-import os
+from lerobot_prefflow.extras import headless_rendering
 
-# Headless rendering, as the insertion sim sets it (lerobot_prefflow/sim/env.py); read when MuJoCo is imported.
-os.environ.setdefault("MUJOCO_GL", "egl")
-if os.environ["MUJOCO_GL"] in ("egl", "osmesa"):
-    os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
+headless_rendering()  # before gymnasium's Meta-World envs import MuJoCo
 
 import gymnasium as gym  # noqa: E402
 import numpy as np  # noqa: E402

@@ -24,10 +24,10 @@ from __future__ import annotations
 import math
 import os
 
-os.environ.setdefault("MUJOCO_GL", "egl")
+from lerobot_prefflow.extras import headless_rendering  # noqa: E402
+
+headless_rendering()  # before mujoco is imported
 os.environ.setdefault("LP_NUM_THREADS", "0")
-if os.environ["MUJOCO_GL"] in ("egl", "osmesa"):
-    os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
 
 import gymnasium as gym  # noqa: E402
 import numpy as np  # noqa: E402
