@@ -10,6 +10,8 @@ Importing this package registers with LeRobot:
 - policy `pi05_small` (LeRobot's pi05 at laptop size, for tests and the simulated benchmark),
 - policy `pi0_small` (LeRobot's pi0 with pi05_small's towers, for the pi0 backbone's tests),
 - policy `smolvla_small` (LeRobot's SmolVLA on a small VLM built in code, no Hub download),
+- processor step `prefflow_action_offset` (a fixed offset on every action: Table IV's constant correction as a
+  postprocessor step, `policies/action_offset.py`),
 - env `prefflow_insertion` (the simulated precision-insertion tasks; running it needs the `[sim]` extra),
 - env `prefflow_metaworld` (LeRobot's Meta-World env at a small image size; needs the `[metaworld]` extra),
 - robot `prefflow_sim` (that env as a LeRobot robot) and teleoperator `prefflow_scripted` (the scripted human),
@@ -26,6 +28,7 @@ from .policies.smolvla_small import SmolVLASmallConfig
 from .policies.smolvla_small import processor_smolvla_small as _smolvla_small_processors  # noqa: F401  (registers steps)
 from .policies.prefflow import PrefflowConfig
 from .policies.prefflow import processor_prefflow as _prefflow_processors  # noqa: F401  (registers steps)
+from .policies import action_offset as _action_offset  # noqa: F401  (registers prefflow_action_offset)
 from .policies.flowdagger import FlowDAggerConfig
 from .policies.qgf import QGFConfig
 from .policies.prefflow_temporal import PrefflowTemporalConfig

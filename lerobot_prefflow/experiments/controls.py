@@ -27,16 +27,18 @@ from torch import Tensor
 
 from lerobot_prefflow.backbones.protocol import EncodedObservation
 from lerobot_prefflow.data.schema import HUMAN_CHUNK, ROBOT_CHUNK, ROLE, ROLE_PAIR
+from lerobot_prefflow.policies.action_offset import add_action_offset
 from lerobot_prefflow.policies.prefflow.configuration_prefflow import PrefflowConfig
 
 CONTROL_KEYS = ("action_offset", "action_offset_scale", "shuffle_context")
 
 
 def offset_actions(chunk: Tensor, offset: list[float] | None, scale: float = 1.0) -> Tensor:
-    """`chunk` (B, H, A) with `scale · offset` (A,) added to every action; unchanged when `offset` is None."""
+    """`chunk` (B, H, A) with `scale · offset` (A,) added to every action; unchanged when `offset` is None. The
+    same arithmetic as the postprocessor step that deploys the constant correction (`policies/action_offset.py`)."""
     if offset is None:
         return chunk
-    return chunk + scale * torch.as_tensor(offset, dtype=chunk.dtype, device=chunk.device)
+    return add_action_offset(chunk, offset, scale)
 
 
 class ContextShuffle:
