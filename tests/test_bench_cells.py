@@ -37,6 +37,8 @@ def test_the_deploy_split_keeps_its_stage_keys_and_folders(tmp_path):
 class FakeBench:
     """Records each evaluation's overrides; validation success is `rates[scale]`."""
 
+    supported_controls = Benchmark.supported_controls  # the insertion benchmark's
+
     def __init__(self, preset, rates):
         self.preset, self.rates, self.calls = preset, rates, []
 

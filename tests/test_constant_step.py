@@ -1,6 +1,6 @@
 """The constant correction as a postprocessor step (`prefflow_action_offset`, policies/action_offset.py): what it
 adds, its round trip through a saved pipeline, a checkpoint that lerobot-eval loads giving the in-process
-`ConstantCorrection`'s actions, and its errors (CPU, offline)."""
+`ConstantCorrection`'s actions, its errors, and how the Meta-World benchmark deploys it (CPU, offline)."""
 
 from __future__ import annotations
 
@@ -12,7 +12,8 @@ from pathlib import Path
 import pytest
 import torch
 
-from lerobot_prefflow.experiments.controls import ConstantCorrection
+from lerobot_prefflow.experiments.controls import ConstantCorrection, run_controls
+from lerobot_prefflow.experiments.stages import StageResult
 from lerobot_prefflow.policies.action_offset import (
     ACTION_OFFSET_STEP,
     POSTPROCESSOR_FILE,
@@ -22,6 +23,7 @@ from lerobot_prefflow.policies.action_offset import (
 )
 
 from .conftest import ACTION_DIM, make_policy, raw_batch
+from .test_bench_cells import FakeBench
 
 PAIRS_REPO = "local/prefflow_pairs_synthetic"  # write_synthetic_pairs_dataset's
 OFFSET = [0.1, -0.2, 0.05, 0.3]
@@ -194,3 +196,54 @@ print(ProcessorStepRegistry.get("prefflow_action_offset").__name__)
     proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert proc.stdout.split()[-1] == "ActionOffsetProcessorStep"
+
+
+# ---------------------------------------------------------------- the Meta-World benchmark's constant row
+
+def test_meta_world_deploys_the_constant_as_a_checkpoint_and_runs_no_shuffled_context(scorer_dir, tmp_path):
+    from lerobot_prefflow.experiments.metaworld_pipeline import (
+        MetaworldBenchmark,
+        deployed_checkpoint,
+        lerobot_eval_command,
+    )
+    from lerobot_prefflow.experiments.pipeline import Benchmark
+    from lerobot_prefflow.experiments.presets import PRESETS
+
+    p = PRESETS["metaworld"]
+    assert p.controls and MetaworldBenchmark.supported_controls == ("constant",)
+    assert Benchmark.supported_controls == ("constant", "shuffled_context")  # the insertion benchmark: both
+    assert deployed_checkpoint(scorer_dir, {"guidance.weight": 1.0}, tmp_path) == (scorer_dir, {"guidance.weight": 1.0})
+    overrides = {"inference_mode": "base", "action_offset": OFFSET, "action_offset_scale": 2.0}
+    model, flags = deployed_checkpoint(scorer_dir, overrides, tmp_path)
+    assert model == tmp_path / "model" and flags == {"inference_mode": "base"}
+    assert json.loads((model / POSTPROCESSOR_FILE).read_text())["steps"][0]["config"] == {"offset": OFFSET,
+                                                                                          "scale": 2.0}
+    cmd = lerobot_eval_command(model, "reach-v3", p, 200_000, 1, 1, tmp_path / "eval", flags)
+    assert f"--policy.path={model.resolve()}" in cmd and "--policy.inference_mode=base" in cmd
+    assert not [a for a in cmd if "offset" in a]
+    with pytest.raises(ValueError, match="shuffle_context: .* the shuffled context is not run on Meta-World"):
+        lerobot_eval_command(scorer_dir, "reach-v3", p, 200_000, 1, 1, tmp_path / "eval", {"shuffle_context": True})
+
+
+class FakeMetaworldBench(FakeBench):
+    supported_controls = ("constant",)  # MetaworldBenchmark's
+
+
+def test_meta_world_chooses_the_constants_scale_on_validation_and_reports_only_it(scorer_dir, pairs_dir, tmp_path):
+    from lerobot_prefflow.experiments.presets import PRESETS
+
+    scorer = StageResult("scorer", tmp_path / "stage", "s", True, {})
+    (tmp_path / "stage").mkdir()
+    (tmp_path / "stage" / "model").symlink_to(scorer_dir)
+    (tmp_path / "pairs").mkdir()
+    (tmp_path / "pairs" / "dataset").symlink_to(pairs_dir)
+    pairs = StageResult("pairs", tmp_path / "pairs", "p", True, {})
+    bench = FakeMetaworldBench(PRESETS["metaworld"], {0.5: 0.2, 1.0: 0.1, 2.0: 0.2})
+    reported, out = [], {}
+    run_controls(bench, "reach-v3", scorer, pairs, 1.0, lambda *a: reported.append(a), out)
+    assert [(c[0], c[1]) for c in bench.calls] == [("constant_val", "validation")] * 3
+    assert out["constant_correction"]["scale"] == 0.5  # the best, the smaller of a tie
+    ((key, model, overrides, label),) = reported  # no shuffled-context row
+    assert (key, model, label) == ("constant", scorer, "constant")
+    assert overrides == {"inference_mode": "base", "action_offset": out["constant_correction"]["offset"],
+                         "action_offset_scale": 0.5}

@@ -1,6 +1,7 @@
 """The PreferenceFlow loop on Meta-World, end to end at toy sizes: `prefflow-bench --preset=metaworld` on a v3 task
 (scripted-expert demos, a `pi05_small` base by lerobot-train, disagreement takeovers, prefflow-pairs, the scorer by
-lerobot-train, lerobot-eval on `--env.type=prefflow_metaworld`), and the errors it gives before any work.
+lerobot-train, lerobot-eval on `--env.type=prefflow_metaworld`, Table IV's constant correction as a checkpoint of
+its own), and the errors it gives before any work.
 
 The loop needs the `[metaworld]` extra and is skipped without it; its numbers are meaningless (4 training steps).
 """
@@ -16,6 +17,7 @@ from pathlib import Path
 import pytest
 
 from lerobot_prefflow import metaworld as mw
+from lerobot_prefflow.experiments.pipeline import override_tag
 from lerobot_prefflow.scripts import prefflow_bench
 
 BIN = Path(sys.executable).parent
@@ -23,7 +25,7 @@ TASK = "reach-v3"  # any v3 task runs; this one's expert finishes in about 50 st
 TOY = ["--set=demos=2", "--set=base_steps=4", "--set=base_batch=4", "--set=takeover_episodes=2",
        "--set=scorer_steps=4", "--set=scorer_batch=4", "--set=val_episodes=1", "--set=eval_episodes=1",
        "--set=guidance_grid=[1.0]", "--set=data_sizes=[0]", "--set=flowdagger_alphas=[]", "--set=image_size=32",
-       "--set=episode_length=60", "--set=eval_batch_size=1"]
+       "--set=episode_length=60", "--set=eval_batch_size=1", "--set=constant_scales=[0.5,1.0]"]
 
 
 def test_bad_tasks_and_a_missing_extra_are_refused_before_any_work(tmp_path, capsys):
@@ -77,9 +79,25 @@ def test_the_loop_runs_end_to_end_on_a_meta_world_task(tmp_path):
     (scorer,) = (root / "scorers").iterdir()
     assert json.loads((scorer / "model" / "config.json").read_text())["type"] == "prefflow"
 
+    report = json.loads((work / "docs" / "results.json").read_text())
+    assert set(report["methods"]) == {"frozen", "prefflow", "constant"} and report["preset"]["env"] == "metaworld"
+    constant = report["constant_correction"][TASK]
+    assert len(constant["offset"]) == 4 and set(constant["validation"]) == {"0.5", "1.0"}
+    assert constant["scale"] in (0.5, 1.0)
+    tag = f"action_offset{override_tag(constant['offset'])}_action_offset_scale{{}}_inference_modebase"
     results = {d.name: json.loads((d / "result.json").read_text()) for d in (root / "evals").iterdir()}
     assert set(results) == {"frozen_evaluation_default", "prefflow_val_validation_guidance.weight1.0",
-                            "prefflow_evaluation_guidance.weight1.0"}
+                            "prefflow_evaluation_guidance.weight1.0", f"constant_val_validation_{tag.format(0.5)}",
+                            f"constant_val_validation_{tag.format(1.0)}",
+                            f"constant_evaluation_{tag.format(constant['scale'])}"}
+    # The constant correction: lerobot-eval on a checkpoint in its stage folder whose postprocessor adds the offset.
+    name = f"constant_evaluation_{tag.format(constant['scale'])}"
+    command = results[name]["command"]
+    assert f"--policy.path={root / 'evals' / name / 'model'}" in command and "--policy.inference_mode=base" in command
+    post = json.loads((root / "evals" / name / "model" / "policy_postprocessor.json").read_text())
+    assert post["steps"][0] == {"registry_name": "prefflow_action_offset",
+                                "config": {"offset": constant["offset"], "scale": constant["scale"]}}
+    assert report["methods"]["constant"][TASK]["episodes"] == 1
     guided = results["prefflow_evaluation_guidance.weight1.0"]
     assert guided["seeds"] == [300_000] and results["prefflow_val_validation_guidance.weight1.0"]["seeds"] == [200_000]
     assert "--env.type=prefflow_metaworld" in guided["command"] and "--policy.guidance.weight=1.0" in guided["command"]
@@ -87,5 +105,3 @@ def test_the_loop_runs_end_to_end_on_a_meta_world_task(tmp_path):
         info = json.loads((root / "evals" / name / "eval" / "eval_info.json").read_text())
         assert info["overall"]["n_episodes"] == 1
         assert [(root / "evals" / name / "eval" / v).is_file() for v in result["videos"]] == [True]
-    report = json.loads((work / "docs" / "results.json").read_text())
-    assert set(report["methods"]) == {"frozen", "prefflow"} and report["preset"]["env"] == "metaworld"

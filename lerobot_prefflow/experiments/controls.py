@@ -10,6 +10,11 @@ wrap=...)`), so the checkpoint is the full scorer's, deployed as every other met
 - *Shuffled context* (`shuffled_context`, `ContextShuffle`): the trained scorer guides with another episode's
   conditioning features, so its correction can no longer follow the state.
 
+The constant correction also deploys without a wrapper, as a step of a checkpoint's postprocessor
+(`policies/action_offset.py`, `write_constant_correction_checkpoint`): Meta-World, which evaluates only through
+`lerobot-eval --policy.path`, runs it that way; the insertion benchmark keeps the wrapper (the same arithmetic,
+`add_action_offset`).
+
 The benchmark names a control in an evaluation's overrides (`CONTROL_KEYS`: `action_offset`,
 `action_offset_scale`, `shuffle_context`, as the stage keys have always named them); `split_controls` turns them
 into the wrapper and leaves the rest as `--policy.*` config overrides.
@@ -168,15 +173,21 @@ def shuffled_context(policy):
     return policy
 
 
+def constant_correction_of(overrides: dict) -> tuple[list[float], float] | None:
+    """The constant correction's (offset, scale) that benchmark overrides name, or None."""
+    offset = overrides.get("action_offset")
+    return None if offset is None else (offset, overrides.get("action_offset_scale", 1.0))
+
+
 def split_controls(overrides: dict) -> tuple[dict, Callable | None]:
     """Benchmark overrides → (`--policy.*` config overrides, the control's policy wrapper or None)."""
     config = {k: v for k, v in overrides.items() if k not in CONTROL_KEYS}
-    offset, scale = overrides.get("action_offset"), overrides.get("action_offset_scale", 1.0)
+    constant = constant_correction_of(overrides)
     shuffle = bool(overrides.get("shuffle_context", False))
-    if offset is not None and shuffle:
+    if constant is not None and shuffle:
         raise ValueError("prefflow: run one control at a time (the constant correction or the shuffled context).")
-    if offset is not None:
-        return config, lambda policy: ConstantCorrection(policy, offset, scale)
+    if constant is not None:
+        return config, lambda policy: ConstantCorrection(policy, *constant)
     if shuffle:
         return config, shuffled_context
     return config, None
@@ -194,8 +205,9 @@ def constant_offset(scorer_model, pairs) -> list[float]:
     return [round(v, 6) for v in normalised_offset(preprocessor, raw)]  # rounded: a stable stage key
 
 
-def run_controls(bench, task: str, scorer, pairs, lam: float, report: Callable, out: dict) -> None:
-    """Evaluate both controls of `task` (`report(key, model, overrides, label)` records a method's trials)."""
+def run_constant_correction(bench, task: str, scorer, pairs, report: Callable, out: dict) -> None:
+    """The constant correction of `task`: `scorer`'s frozen base plus `pairs`' mean difference, its scale the best of
+    `preset.constant_scales` on validation seeds (ties → the smaller scale), reported as method `constant`."""
     p = bench.preset
     offset = constant_offset(scorer, pairs)
     base_mode = {"inference_mode": "base", "action_offset": offset}
@@ -208,4 +220,12 @@ def run_controls(bench, task: str, scorer, pairs, lam: float, report: Callable, 
     out["constant_correction"] = {"offset": offset, "scale": scale,
                                   "validation": {s: rate for rate, _, s in scores}}
     report("constant", scorer, {**base_mode, "action_offset_scale": scale}, "constant")
-    report("shuffled_context", scorer, {"guidance.weight": lam, "shuffle_context": True}, "shuffled")
+
+
+def run_controls(bench, task: str, scorer, pairs, lam: float, report: Callable, out: dict) -> None:
+    """Evaluate the controls of `task` that its simulator runs (`bench.supported_controls`: the insertion sim both,
+    Meta-World the constant correction only); `report(key, model, overrides, label)` records a method's trials."""
+    if "constant" in bench.supported_controls:
+        run_constant_correction(bench, task, scorer, pairs, report, out)
+    if "shuffled_context" in bench.supported_controls:
+        report("shuffled_context", scorer, {"guidance.weight": lam, "shuffle_context": True}, "shuffled")

@@ -8,7 +8,10 @@ base's `lerobot-train`, `prefflow-pairs`, the scorer's and FlowDAgger's `lerobot
 - takeovers: the frozen base driving, the expert taking over on FlowDAgger's disagreement trigger
   (metaworld/expert.py, `DisagreementTakeover`), recorded in DAgger's `intervention` schema;
 - evaluations: `lerobot-eval --env.type=prefflow_metaworld`, each method's config overrides as `--policy.*` flags,
-  on `episode_seeds(purpose, n)` (lerobot-eval seeds episode i with `--seed` + i).
+  on `episode_seeds(purpose, n)` (lerobot-eval seeds episode i with `--seed` + i). Table IV's constant correction
+  (`controls=true`) is a checkpoint of its own, written in its evaluation's stage folder: the scorer's with
+  `inference_mode=base` and a postprocessor that adds the offset (policies/action_offset.py). The shuffled-context
+  control wraps a loaded policy in-process, which lerobot-eval cannot, and is not run here.
 
 Seeds use the insertion benchmark's disjoint ranges (sim/seeds.py): demos, takeovers, validation and the reported
 evaluations never share an episode. No task-specific code: the task is a name LeRobot's Meta-World table knows.
@@ -24,7 +27,7 @@ from pathlib import Path
 from lerobot_prefflow import metaworld as mw
 from lerobot_prefflow.package_data import config_file
 
-from .controls import CONTROL_KEYS
+from .controls import CONTROL_KEYS, constant_correction_of
 from .pipeline import Benchmark, override_tag
 from .runner import BIN, run_script
 from .stages import StageResult
@@ -62,8 +65,9 @@ def lerobot_eval_command(model: Path, task: str, preset, start_seed: int, n_epis
     overrides = overrides or {}
     controls = sorted(set(overrides) & set(CONTROL_KEYS))
     if controls:  # they wrap a loaded policy in this process (experiments/controls.py); lerobot-eval cannot
-        raise ValueError(f"{', '.join(controls)}: Table IV's controls are not run on Meta-World (lerobot-eval loads "
-                         "the policy itself); set controls=false")
+        raise ValueError(f"{', '.join(controls)}: lerobot-eval loads the policy itself, so a control that wraps it "
+                         "cannot be a flag; the constant correction is a checkpoint of its own "
+                         "(`write_constant_correction_checkpoint`), and the shuffled context is not run on Meta-World")
     cmd = [str(BIN / "lerobot-eval"), f"--policy.path={Path(model).resolve()}", "--policy.device=cpu",
            "--env.type=prefflow_metaworld", f"--env.task={task}", f"--env.image_size={preset.image_size}",
            f"--eval.n_episodes={n_episodes}", f"--eval.batch_size={batch_size}", f"--seed={start_seed}",
@@ -84,10 +88,23 @@ def read_eval_info(path: Path) -> dict:
                        if Path(v).is_relative_to(Path(path).parent)]}
 
 
+def deployed_checkpoint(model: Path, overrides: dict, tmp: Path) -> tuple[Path, dict]:
+    """What lerobot-eval loads for `overrides`: (`model`, `overrides`), or with the constant correction's keys a
+    checkpoint written at `tmp / "model"` whose postprocessor adds the offset, and the other overrides."""
+    from lerobot_prefflow.policies.action_offset import write_constant_correction_checkpoint
+
+    constant = constant_correction_of(overrides)
+    if constant is None:
+        return model, overrides
+    rest = {k: v for k, v in overrides.items() if k not in ("action_offset", "action_offset_scale")}
+    return write_constant_correction_checkpoint(model, tmp / "model", *constant), rest
+
+
 class MetaworldBenchmark(Benchmark):
     """`Benchmark` on LeRobot's Meta-World env; `preset.tasks` are Meta-World v3 task names."""
 
     base_config = BASE_CONFIG  # the sim's, without camera dropout: Meta-World's objects are seen only by the camera
+    supported_controls = ("constant",)  # through lerobot-eval: the shuffled context wraps the policy in-process
 
     def _task_dir(self, task: str, deployed: bool = True) -> Path:
         return self.workdir / task  # one simulator setting per task: no split folders
@@ -144,22 +161,25 @@ class MetaworldBenchmark(Benchmark):
                   "overrides": overrides, "batch_size": batch_size, **env_fingerprint(p)}
         tag = "_".join(f"{k}{override_tag(v)}" for k, v in sorted(overrides.items())) or "default"
         tag += "" if checkpoint == "model" else f"_{checkpoint}"
+        folder = self._task_dir(task) / "evals" / f"{label}_{purpose}_{tag}"
 
         def build(tmp: Path) -> dict:
-            cmd = lerobot_eval_command(model.path / checkpoint, task, p, seeds[0], n_episodes, batch_size,
-                                       tmp / "eval", overrides)
+            deployed, flags = deployed_checkpoint(model.path / checkpoint, overrides, tmp)
+            cmd = lerobot_eval_command(deployed, task, p, seeds[0], n_episodes, batch_size, tmp / "eval", flags)
             start = time.time()
             run_script(cmd, tmp / "eval.log")
+            command = cmd[1:]
+            if deployed.is_relative_to(tmp):  # written here: named where it stays once the stage is in place
+                command = [a.replace(str(deployed.resolve()), str(folder / "model")) for a in command]
             result = {**read_eval_info(tmp / "eval" / "eval_info.json"), "task": task, "purpose": purpose,
-                      "batch_size": batch_size, "wall_s": round(time.time() - start, 1), "command": cmd[1:]}
+                      "batch_size": batch_size, "wall_s": round(time.time() - start, 1), "command": command}
             if result["seeds"] != seeds:
                 raise RuntimeError(f"lerobot-eval ran seeds {result['seeds'][:3]}…, not {seeds[:3]}…")
             (tmp / "result.json").write_text(json.dumps(result, indent=2))
             return {"success_rate": result["success_rate"], "successes": int(sum(result["successes"])),
                     "episodes": n_episodes}
 
-        return self._stage(f"eval:{task}:{label}:{purpose}", self._task_dir(task) / "evals" / f"{label}_{purpose}_{tag}",
-                           inputs, build)
+        return self._stage(f"eval:{task}:{label}:{purpose}", folder, inputs, build)
 
 
 def check_ready(preset) -> tuple[str, ...]:

@@ -74,6 +74,7 @@ class Benchmark:
     """Runs one preset in `workdir`; every stage can also be run alone through `run_stages`."""
 
     base_config = BASE_CONFIG  # the base's lerobot-train config (another simulator's subclass has its own)
+    supported_controls = ("constant", "shuffled_context")  # Table IV's controls `Preset.controls` runs here
 
     def __init__(self, preset: Preset, workdir: Path, force: tuple[str, ...] = (),
                  before_stage: Callable[[], object] | None = None, console: Console | None = None):

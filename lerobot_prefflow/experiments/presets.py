@@ -44,8 +44,8 @@ class Preset:
     # cells, whose per-cell detector biases no constant offset corrects (lerobot_prefflow/sim/README.md).
     demo_split: str = "demo"
     deploy_split: str = "deploy"
-    # Table IV's constant-correction and shuffled-context controls (experiments/controls.py); the constant's scale
-    # is the best of `constant_scales` on validation seeds.
+    # Table IV's constant-correction and shuffled-context controls (experiments/controls.py), those the simulator
+    # runs (Meta-World: the constant only); the constant's scale is the best of `constant_scales` on validation seeds.
     controls: bool = False
     constant_scales: tuple[float, ...] = (0.5, 1.0, 2.0)
     # Intervention BC tuned as carefully as λ: a constant learning rate from `bc_lrs` × the steps of
@@ -166,12 +166,14 @@ PRESETS["table1"] = Preset(**{**PRESETS["paper"].to_dict(), "name": "table1", "d
 # Meta-World through LeRobot's own env (issue 34), any v3 task by name (`--tasks=assembly-v3`): a base trained on a
 # few dozen scripted-expert demos, FlowDAgger's disagreement takeovers, and every deployment through `lerobot-eval
 # --env.type=prefflow_metaworld` (experiments/metaworld_pipeline.py). Table I's frozen base, PreferenceFlow and
-# FlowDAgger with λ and α chosen on validation seeds; no latency stage and no videos of its own (lerobot-eval keeps
-# each evaluation's first videos in its stage folder). The demos' count and the base's steps are the numbers to
-# change, on validation seeds, when the base succeeds too often or too rarely.
+# FlowDAgger with λ and α chosen on validation seeds, and Table IV's constant correction (a checkpoint whose
+# postprocessor adds the offset, its scale chosen on validation seeds; Meta-World runs no shuffled-context control);
+# no latency stage and no videos of its own (lerobot-eval keeps each evaluation's first videos in its stage
+# folder). The demos' count and the base's steps are the numbers to change, on validation seeds, when the base
+# succeeds too often or too rarely.
 PRESETS["metaworld"] = Preset(
     name="metaworld", tasks=("assembly-v3",), demos=30, base_steps=1500, base_batch=32, takeover_episodes=50,
     failed_rollouts=0, scorer_steps=600, scorer_batch=32, bc_steps=0, val_episodes=10, eval_episodes=50,
     guidance_grid=(0.25, 0.5, 1.0, 2.0, 4.0), data_sizes=(0, 50), latency_repeats=0, videos=0, ablations=False,
-    baselines=False, flowdagger_alphas=(0.25, 0.5, 0.75, 1.0), env="metaworld",
+    baselines=False, flowdagger_alphas=(0.25, 0.5, 0.75, 1.0), controls=True, env="metaworld",
 )
