@@ -2,10 +2,10 @@
 state? (issue 20, item 3)
 
     python benchmarks/grad_by_cell.py --policy.path=<prefflow scorer pretrained_model> --task usb \
-        --split deploy_cells --episodes 20 [--max-height 0.005] [--out docs/images/grad_by_cell_usb.png] [--json x.json]
+        --split deploy_cells --episodes 20 [--seeds validation] [--max-height 0.005] [--out docs/images/grad_by_cell_usb.png] [--json x.json]
 
 Rolls the frozen base out (the scorer's checkpoint with `inference_mode=base`, so the states are the frozen
-policy's) on evaluation seeds of a multi-cell split. At every chunk boundary with the tip at most `--max-height`
+policy's) on the validation seeds (``--seeds``) of a multi-cell split. At every chunk boundary with the tip at most `--max-height`
 above the board, it samples the base's chunk and takes ∇ₐF at its first scored step, and converts the step it asks
 for, a ← a + ∇F, into the robot's units (mm, through the base's unnormaliser: the push per unit λ). Beside it the
 needed correction: the true port in the detector frame minus that first action (privileged). The figure scatters
@@ -118,6 +118,9 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     add_sim_policy_args(parser, split="deploy_cells", episodes=20)
     parser.add_argument("--max-height", type=float, default=0.005, help="states at most this high (m); default 5 mm")
+    parser.add_argument("--seeds", default="validation", choices=("validation", "evaluation"),
+                        help="whose seeds the frozen base rolls out on (default: validation; a diagnostic, so the "
+                             "final evaluation range is never offered)")
     parser.add_argument("--out", default="grad_by_cell.png")
     parser.add_argument("--json", default=None)
     args = parser.parse_args()
@@ -135,7 +138,7 @@ def main() -> None:
     cells = env.unwrapped.split_spec.cell_names
     if not cells:
         parser.error(f"--split {args.split} has no cells; use a multi-cell split (deploy_cells)")
-    rows = collect(env, adapter, episode_seeds("evaluation", args.episodes), args.max_height)
+    rows = collect(env, adapter, episode_seeds(args.seeds, args.episodes), args.max_height)
     env.close()
     summary = summarise(rows, cells)
     plot(rows, cells, args.out, f"{args.task}, {args.split}: {summary['states']} states ≤ "

@@ -106,7 +106,7 @@ class Terminal:
     """A child process whose stdin/stdout/stderr are one pseudo-terminal."""
 
     def __init__(self, cmd: list[str], log_path: Path | None, echo: bool, env: dict | None = None):
-        import pty
+        import pty  # POSIX only: the module still imports (and --help runs) where pty does not
 
         self.master, slave = pty.openpty()
         env = dict(os.environ if env is None else env)
