@@ -219,7 +219,10 @@ def run(args) -> dict:
     repro = result.robot_chunk_reproduction
     print(f"median window gap ‖h − r‖ = {result.typical_gap:.4g} (action units); λ = 0 reproduces the recorded "
           f"robot chunks to {repro:.2g}")
-    if repro is not None and repro > 1e-3 * result.typical_gap:
+    # Batches of another size than the conversion's round differently: on the quick preset's held-out windows
+    # that left 1.4e-4 (0.7 % of the median gap) with the same base and step count, so only a larger difference
+    # hints at another sampler.
+    if repro is not None and repro > 5e-2 * result.typical_gap:
         print(f"note: λ = 0 is not the recorded robot chunk (the checkpoint samples with "
               f"{cfg.num_inference_steps or policy.backbone.num_inference_steps} flow steps; did the conversion "
               "use the base's own?). The metrics stay paired: r is this run's own λ = 0 sample.")
