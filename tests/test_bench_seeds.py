@@ -92,6 +92,40 @@ def test_every_method_is_paired_against_preferenceflow_and_outcomes_are_required
     assert seeds.main([*map(str, paths), f"--out={tmp_path / 't.md'}", "--no-paired"]) == 0
 
 
+def test_the_targets_compare_each_method_with_the_frozen_base_and_need_the_paired_interval(tmp_path):
+    def with_rows(run, constant, shuffled, bc):
+        cell = lambda k: {"success_rate": k / 50, "successes": k, "episodes": 50,  # noqa: E731
+                          "outcomes": [[300000 + i, i < k] for i in range(50)]}
+        for key, k in (("constant", constant), ("shuffled_context", shuffled), ("interv_bc", bc)):
+            run["methods"][key] = {t: cell(k) for t in run["tasks"]}
+        return run
+
+    # frozen 25/50 = 50 %; constant 54 % (+4, met), shuffled 64 % (+14, missed), BC 48 % (−2, missed),
+    # PreferenceFlow 85 % (+35 with a paired interval well above 0, met)
+    a = with_rows(_run(0, {"usb": 45, "sata": 40}), 27, 32, 24)
+    b = with_rows(_run(1, {"usb": 35, "sata": 50}), 27, 32, 24)
+    rows = {r["method"]: r for r in seeds.combine([a, b])["targets"]}
+    assert rows["constant"]["delta_pp"] == pytest.approx(4.0) and rows["constant"]["met"]
+    assert rows["shuffled_context"]["delta_pp"] == pytest.approx(14.0) and not rows["shuffled_context"]["met"]
+    assert rows["interv_bc"]["delta_pp"] == pytest.approx(-2.0) and not rows["interv_bc"]["met"]
+    lo, hi = rows["prefflow"]["paired_ci_pp"]
+    assert rows["prefflow"]["delta_pp"] == pytest.approx(35.0) and 0 < lo < 35.0 < hi and rows["prefflow"]["met"]
+    # +20 pp on the mean is not enough when the paired interval reaches below 0: frozen 10/50, PreferenceFlow 5/50
+    # on one seed (−10 pp) and 50/50 on the other (+80 pp); a bootstrap draw of the first seed twice is negative
+    c, d = _run(0, {"usb": 5}, frozen=10), _run(1, {"usb": 50}, frozen=10)
+    row = seeds.combine([c, d])["targets"][0]
+    assert row["method"] == "prefflow" and row["delta_pp"] == pytest.approx(35.0)
+    assert row["paired_ci_pp"][0] <= 0 and not row["met"]
+    paths = []
+    for i, run in enumerate((a, b)):
+        paths.append(tmp_path / f"r{i}.json")
+        paths[-1].write_text(json.dumps(run))
+    assert seeds.main([*map(str, paths), f"--out={tmp_path / 's.md'}"]) == 0
+    text = (tmp_path / "s.md").read_text()
+    assert "| Shuffled context (control) | at most frozen +10 pp | +14.0 | **no** |" in text
+    assert "| Constant correction (control) | at most frozen +10 pp | +4.0 | yes |" in text
+
+
 def test_the_offline_and_rollout_lambda_picks_are_tabled_per_seed_and_task(tmp_path):
     """Issue "Tune without a robot", item 2: per seed and task, both picks and the evaluation success of each."""
     a, b = _run(0, {"usb": 45}), _run(1, {"usb": 35})

@@ -92,6 +92,7 @@ def combine(runs: list[dict], paired: bool = True, sources: list[str] | None = N
                 "data_curve": data_curve(runs, tasks), "tuning_agreement": tuning_agreement(runs, tasks)}
     if paired:
         combined["paired"] = paired_statistics(runs, list(methods), tasks, sources or [None] * len(runs))
+    combined["targets"] = target_checks(combined)
     return combined
 
 
@@ -134,6 +135,50 @@ def tuning_markdown(rows: list[dict]) -> list[str]:
         same = sum(r["offline_lambda"] == r["rollout_lambda"] for r in rows)
         md += ["", f"Same λ in {same} of {len(rows)}; mean Δ {sum(deltas) / len(deltas):+.1f} pp over "
                    f"{len(deltas)} task × seed cells."]
+    return md
+
+
+# Issue 29's done-when on the mean over tasks and seeds: (method, the comparison, pp against the frozen base).
+TARGETS = [("constant", "at most", 10.0), ("shuffled_context", "at most", 10.0), ("prefflow", "at least", 20.0),
+           ("interv_bc", "at least", 0.0)]
+
+
+def target_checks(combined: dict) -> list[dict]:
+    """Each of `TARGETS` the runs have: the method's mean minus the frozen base's (pp), whether it meets the target,
+    and for PreferenceFlow also its paired interval against the frozen base, which must lie above 0."""
+    methods = combined["methods"]
+    if "frozen" not in methods:
+        return []
+    frozen = methods["frozen"]["mean"]
+    rows = []
+    for key, relation, pp in TARGETS:
+        if key not in methods:
+            continue
+        delta = methods[key]["mean"] - frozen
+        met = delta <= pp if relation == "at most" else delta >= pp
+        row = {"method": key, "target": f"{relation} frozen {pp:+g} pp", "delta_pp": delta, "met": met}
+        vs = ((combined.get("paired") or {}).get("methods", {}).get("frozen") or {}).get("vs_reference")
+        if key == "prefflow" and vs:  # frozen − PreferenceFlow, so PreferenceFlow − frozen is its mirror
+            lo, hi = -vs["ci_pp"][1], -vs["ci_pp"][0]
+            row.update(paired_ci_pp=[lo, hi], met=met and lo > 0)
+        rows.append(row)
+    return rows
+
+
+def targets_markdown(rows: list[dict]) -> list[str]:
+    if not rows:
+        return []
+    labels = {key: label for _, key, label in ROWS}
+    md = ["", "## Against the targets (issue 29, on the mean over tasks and seeds)", "",
+          "| Method | target | measured, pp vs frozen | met |", "|---|---|---|---|"]
+    for r in rows:
+        measured = f"{r['delta_pp']:+.1f}"
+        target = r["target"]
+        if "paired_ci_pp" in r:
+            measured += f", paired 95 % CI [{r['paired_ci_pp'][0]:+.1f}, {r['paired_ci_pp'][1]:+.1f}]"
+            target += ", paired CI above 0"
+        md.append(f"| {labels.get(r['method'], r['method'])} | {target} | {measured} | "
+                  f"{'yes' if r['met'] else '**no**'} |")
     return md
 
 
@@ -193,6 +238,7 @@ def to_markdown(combined: dict, sources: list[str]) -> str:
         md.append(f"| {label} | " + " | ".join(cells) + " | "
                   + " / ".join(f"{m:.1f}" for m in row["mean_per_seed"]) + f" | {row['mean']:.1f} |")
     md += paired_markdown(combined)
+    md += targets_markdown(combined.get("targets") or [])
     curve = combined["data_curve"]
     md += ["", "## Data quantity (mean success %)", "", "| takeover episodes | " + " | ".join(map(str, curve["sizes"]))
            + " |", "|" + "---|" * (len(curve["sizes"]) + 1)]
