@@ -231,3 +231,15 @@ def test_the_expert_takes_over_a_base_that_goes_astray_and_finishes():
         env.close()
     assert result.segments[0][0] == 20 and len(result.segments) == 1 and result.segments[0][1] == result.steps
     assert result.success and result.expert_steps == result.steps - 20 and result.trigger_gaps[0] >= 0.5
+
+
+def test_the_base_is_trained_at_the_image_size_the_env_renders(tmp_path):
+    """`--set image_size=96` must reach the base: its config's 64 × 64 would otherwise resize the images back."""
+    from types import SimpleNamespace
+
+    from lerobot_prefflow.experiments.metaworld_pipeline import MetaworldBenchmark
+    from lerobot_prefflow.experiments.pipeline import Benchmark
+
+    fake = SimpleNamespace(preset=SimpleNamespace(image_size=96))
+    assert MetaworldBenchmark.base_train_args(fake) == ["--policy.image_resolution=[96,96]"]
+    assert Benchmark.base_train_args(fake) == []  # the insertion sim's base keys and commands stay as they were

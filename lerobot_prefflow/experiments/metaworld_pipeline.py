@@ -106,6 +106,11 @@ class MetaworldBenchmark(Benchmark):
     base_config = BASE_CONFIG  # the sim's, without camera dropout: Meta-World's objects are seen only by the camera
     supported_controls = ("constant",)  # through lerobot-eval: the shuffled context wraps the policy in-process
 
+    def base_train_args(self) -> list[str]:
+        # The base sees the images at the preset's size: without this its config's 64 × 64 would resize them back.
+        s = self.preset.image_size
+        return [f"--policy.image_resolution=[{s},{s}]"]
+
     def _task_dir(self, task: str, deployed: bool = True) -> Path:
         return self.workdir / task  # one simulator setting per task: no split folders
 

@@ -74,6 +74,11 @@ class Benchmark:
     """Runs one preset in `workdir`; every stage can also be run alone through `run_stages`."""
 
     base_config = BASE_CONFIG  # the base's lerobot-train config (another simulator's subclass has its own)
+
+    def base_train_args(self) -> list[str]:
+        """`lerobot-train` flags for the base beyond its config file, from the preset (none for the insertion sim,
+        whose config holds everything; a simulator whose preset sets what the base sees overrides this)."""
+        return []
     supported_controls = ("constant", "shuffled_context")  # Table IV's controls `Preset.controls` runs here
 
     def __init__(self, preset: Preset, workdir: Path, force: tuple[str, ...] = (),
@@ -140,11 +145,15 @@ class Benchmark:
                                shipped_base_inputs(task), lambda tmp: install_shipped_base(task, tmp / "model"))
         inputs = {"demos": demos.key, "steps": p.base_steps, "batch": p.base_batch, "seed": p.training_seeds[0],
                   "config": _file_hash(self.base_config)}
+        extra = self.base_train_args()
+        if extra:  # only then: the insertion sim's base keys stay what they were
+            inputs["train_args"] = extra
 
         def build(tmp: Path) -> dict:
             # The cosine schedule decays over the run's own length, whatever the preset's step count.
             ckpt = lerobot_train(tmp, demos.path / "dataset", p.base_steps, p.base_batch,
-                                 [f"--config_path={self.base_config}", f"--policy.scheduler_decay_steps={p.base_steps}"],
+                                 [f"--config_path={self.base_config}", f"--policy.scheduler_decay_steps={p.base_steps}",
+                                  *extra],
                                  p.training_seeds[0], "train_base")
             (tmp / "model").symlink_to(ckpt.relative_to(tmp))
             return {"checkpoint": str(ckpt.relative_to(tmp))}
