@@ -26,6 +26,7 @@ MISSING_PATH_ARGS = {
     "flow_steps_samplers": ["--policy.path={missing}"],
     "grad_by_cell": ["--policy.path={missing}"],
     "guidance_shift": ["--policy.path={missing}"],
+    "metaworld_bench": ["open-loop", "--policy.path={missing}"],
     "guidance_survival": ["--policy.path={missing}", "--dataset.root={missing}"],
     "parallel_scorers": ["--pairs={missing}", "--base={missing}"],
     "scorer_direction": ["--policy.path={missing}", "--dataset.root={missing}"],
