@@ -12,8 +12,9 @@ expert's success per task. Needs the `[metaworld]` extra (docs/metaworld.md).
 base predicts its chunk at the expert's observation. Its first `n_action_steps` actions are compared with what the
 expert then did, per quarter of the episode: the actions' mean squared error and how far apart the two would move
 the hand (the actions summed, times Meta-World's 1 cm per unit action; the hand follows a few steps late, so this
-is the commanded, not the reached, displacement). A base that cannot read where the goal is errs most where the
-demos diverge by goal (carrying, placing); one that reads it and still fails in closed loop errs little here.
+is the commanded, not the reached, displacement). Beside it, a goal-blind reference: another of the episodes' expert
+actions at the same fraction of its length. A base near that reference does not read where the goal is; one that
+reads it and still fails in closed loop errs far less than it.
 """
 
 from __future__ import annotations
@@ -92,10 +93,12 @@ def open_loop(policy_path: str, task: str, episodes: int, every: int, image_size
     n = policy.policy.config.n_action_steps
     env = make_env(task, image_size=image_size)
     quarters: list[list] = [[] for _ in range(4)]
+    episodes_actions: list[np.ndarray] = []
     for seed in episode_seeds("validation", episodes):
         frames: list = []
         result = run_episode(env, seed, on_frame=lambda o, a, h: frames.append((o, np.asarray(a, np.float32))))
         expert_actions = np.stack([a for _, a in frames])
+        episodes_actions.append(expert_actions)
         for t in range(0, len(frames) - n + 1, every):
             policy.reset()
             if hasattr(policy, "seed"):
@@ -107,16 +110,26 @@ def open_loop(policy_path: str, task: str, episodes: int, every: int, image_size
             move_cm = float(np.linalg.norm((chunk[:, :3] - target[:, :3]).sum(0)))  # 1 cm per unit action and step
             quarters[min(3, 4 * t // len(frames))].append((mse, move_cm, bool(result.success)))
     env.close()
+    # A goal-blind reference: another of these episodes' expert actions at the same fraction of its length, i.e. what
+    # a policy that knows the phase but not where this episode's objects are would do.
+    blind: list[list] = [[] for _ in range(4)]
+    for i, a in enumerate(episodes_actions):
+        for t in range(0, len(a) - n + 1, every):
+            for j, b in enumerate(episodes_actions):
+                if j != i:
+                    u = min(round(t / len(a) * len(b)), len(b) - n)
+                    blind[min(3, 4 * t // len(a))].append(float(np.linalg.norm((a[t:t + n, :3] - b[u:u + n, :3]).sum(0))))
     rows = []
     for q, vals in enumerate(quarters):
         if vals:
             rows.append({"quarter": q + 1, "chunks": len(vals), "action_mse": float(np.mean([v[0] for v in vals])),
-                         "commanded_displacement_gap_cm": float(np.mean([v[1] for v in vals]))})
+                         "commanded_displacement_gap_cm": float(np.mean([v[1] for v in vals])),
+                         "goal_blind_gap_cm": float(np.mean(blind[q])) if blind[q] else None})
     print_table(f"Open-loop chunks of {policy_path} along the scripted expert, {task}, {episodes} validation "
                 f"episodes, every {every} steps, first {n} actions",
-                ["quarter of the episode", "chunks", "action MSE", "displacement gap (cm)"],
-                [[r["quarter"], r["chunks"], f"{r['action_mse']:.4f}", f"{r['commanded_displacement_gap_cm']:.2f}"]
-                 for r in rows])
+                ["quarter of the episode", "chunks", "action MSE", "displacement gap (cm)", "goal-blind gap (cm)"],
+                [[r["quarter"], r["chunks"], f"{r['action_mse']:.4f}", f"{r['commanded_displacement_gap_cm']:.2f}",
+                  "—" if r["goal_blind_gap_cm"] is None else f"{r['goal_blind_gap_cm']:.2f}"] for r in rows])
     return {"policy": policy_path, "task": task, "episodes": episodes, "every": every, "n_action_steps": n,
             "image_size": image_size, "quarters": rows}
 
