@@ -45,6 +45,7 @@ def test_cells_pool_the_trials_of_every_seed_and_means_average_tasks_per_seed(tm
     text = out.read_text()
     assert "| **PreferenceFlow** | 90 / 70 → 80 [71, 87] | 80 / 100 → 90 [83, 94] | 85.0 / 85.0 | 85.0 |" in text
     assert json.loads(out.with_suffix(".json").read_text())["seeds"] == [0, 1]
+    assert f"    python -m lerobot_prefflow.experiments.seeds {paths[0]} {paths[1]} --out {out}" in text  # the command
 
 
 def test_runs_of_different_protocols_or_the_same_seed_are_refused(tmp_path, capsys):
@@ -152,3 +153,30 @@ def test_the_report_plots_offline_score_against_validation_success(tmp_path):
     path = tmp_path / "fig.png"
     assert _plot_tuning_agreement(results, ["usb"], path) and path.stat().st_size > 1000
     assert not _plot_tuning_agreement({"tuning": {"usb": None}}, ["usb"], tmp_path / "none.png")
+
+
+def test_the_extension_is_its_own_row_beside_preferenceflow_and_paired_against_it(tmp_path):
+    runs = [_run(0, {"usb": 45}), _run(1, {"usb": 35})]
+    for run, k in zip(runs, (40, 50)):
+        run["methods"]["prefflow_cross"] = {"usb": copy.deepcopy(run["methods"]["prefflow"]["usb"])}
+        run["methods"]["prefflow_cross"]["usb"].update(success_rate=k / 50, successes=k,
+                                                      outcomes=[[300000 + i, i < k] for i in range(50)])
+    combined = seeds.combine(runs)
+    assert combined["methods"]["prefflow_cross"]["tasks"]["usb"]["per_seed"] == [80.0, 100.0]
+    assert combined["methods"]["prefflow"]["mean"] == 80.0  # the paper's row is unchanged by the extension
+    text = seeds.to_markdown(combined, ["a", "b"])
+    lines = text.splitlines()
+    ours = lines.index(next(line for line in lines if line.startswith("| **PreferenceFlow** | 90 / 70")))
+    assert lines[ours + 1].startswith("| PreferenceFlow + cross-state negatives (extension) | 80 / 100 → 90")
+    assert "prefflow_cross" in combined["paired"]["methods"]
+
+
+def test_episodes_every_seed_replays_identically_are_pooled_once(tmp_path):
+    # the frozen base is the same in every seed (same outcomes), PreferenceFlow is not
+    combined = seeds.combine([_run(0, {"usb": 45}, frozen=30), _run(1, {"usb": 35}, frozen=30)])
+    frozen = combined["methods"]["frozen"]["tasks"]["usb"]["pooled"]
+    ours = combined["methods"]["prefflow"]["tasks"]["usb"]["pooled"]
+    assert frozen["episodes"] == 50 and frozen["successes"] == 30 and frozen["same_episodes_in_every_seed"]
+    assert ours["episodes"] == 100 and not ours["same_episodes_in_every_seed"]
+    text = seeds.to_markdown(combined, ["a", "b"])
+    assert "| Frozen pi05_small | 60 / 60 → 60 [46, 72] † |" in text

@@ -11,6 +11,7 @@ import pytest
 from lerobot_prefflow.experiments.paired import (
     MissingOutcomesError,
     compare,
+    mean_bootstrap,
     discordant,
     mcnemar_exact,
     outcomes_of,
@@ -70,3 +71,16 @@ def test_episodes_of_different_seeds_cannot_be_paired():
     b = {0: {"usb": {2: True}}}
     with pytest.raises(ValueError, match="not evaluated on the same seeds"):
         discordant(a, b, "usb")
+
+
+def test_an_episode_list_every_seed_replays_is_drawn_once_not_once_per_seed():
+    # the frozen shipped base: the same 50 episodes and outcomes in each of three training seeds
+    one = _outcomes({0: {"usb": 0.6}}, salt=3)
+    replayed = {s: one[0] for s in (0, 1, 2)}
+    w1 = np.diff(mean_bootstrap(one, ["usb"], n_boot=2000)["ci"])[0]
+    w3 = np.diff(mean_bootstrap(replayed, ["usb"], n_boot=2000)["ci"])[0]
+    # drawn per seed, three copies would narrow the interval by about √3 (w3 ≈ 0.58 w1), as if 150 trials
+    assert w3 == pytest.approx(w1, abs=4.1)  # 2 pp granules (50 episodes): each end may move by one
+    # seeds evaluated on different episodes are still resampled apart
+    apart = {s: {"usb": {1000 * s + e: ok for e, ok in one[0]["usb"].items()}} for s in (0, 1, 2)}
+    assert np.diff(mean_bootstrap(apart, ["usb"], n_boot=2000)["ci"])[0] < 0.75 * w1

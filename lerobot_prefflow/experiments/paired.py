@@ -6,7 +6,10 @@ were independent across methods:
 
 - `mcnemar_exact`: the exact two-sided McNemar test on the discordant pairs of one task (all seeds' pairs);
 - `paired_bootstrap`: the mean paired difference (method − reference, in percentage points, averaged over
-  tasks), with a bootstrap interval that resamples training seeds, then episodes within each seed and task;
+  tasks), with a bootstrap interval that resamples training seeds, then episodes within each task. When every
+  seed was evaluated on the same evaluation seeds (the benchmark's crossed design: one episode list, replayed
+  by each training seed), an episode is drawn once and kept in every seed, because its start state is shared:
+  resampling it per seed would count a frozen base that every seed replays as new trials;
 - `mean_bootstrap`: the same resampling for one method's task-mean success.
 
 The input is `outcomes[seed][task] = {episode_seed: success}` per method, read from each run's results.json.
@@ -80,18 +83,30 @@ def _paired_arrays(method: Outcomes, reference: Outcomes | None, tasks: list[str
     return out
 
 
-def _bootstrap(values: dict, tasks: list[str], n_boot: int, rng: np.random.Generator) -> tuple[float, list[float]]:
+def _shared_episodes(outcomes: Outcomes, task: str) -> bool:
+    """Whether every training seed was evaluated on the same evaluation seeds for `task`."""
+    lists = [sorted(tasks[task]) for tasks in outcomes.values()]
+    return all(eps == lists[0] for eps in lists[1:])
+
+
+def _bootstrap(values: dict, tasks: list[str], n_boot: int, rng: np.random.Generator,
+               shared: dict[str, bool] | None = None) -> tuple[float, list[float]]:
     seeds = sorted(values)
+    shared = shared or {}
     point = float(np.mean([np.mean([values[s][t].mean() for t in tasks]) for s in seeds]))
     draws = np.empty(n_boot)
     for i in range(n_boot):
         chosen = rng.choice(seeds, size=len(seeds), replace=True)
+        # crossed design: one draw of the episodes per task, kept in every chosen seed
+        common = {t: rng.integers(0, len(values[seeds[0]][t]), len(values[seeds[0]][t]))
+                  for t in tasks if shared.get(t)}
         per_seed = []
         for s in chosen:
             per_task = []
             for t in tasks:
                 v = values[s][t]
-                per_task.append(v[rng.integers(0, len(v), len(v))].mean())
+                idx = common[t] if t in common else rng.integers(0, len(v), len(v))
+                per_task.append(v[idx].mean())
             per_seed.append(np.mean(per_task))
         draws[i] = np.mean(per_seed)
     lo, hi = np.percentile(draws, [2.5, 97.5])
@@ -101,13 +116,16 @@ def _bootstrap(values: dict, tasks: list[str], n_boot: int, rng: np.random.Gener
 def paired_bootstrap(method: Outcomes, reference: Outcomes, tasks: list[str], n_boot: int = 2000,
                      seed: int = 0) -> dict:
     """Mean over tasks of (method − reference) success, in pp, with its 95 % hierarchical bootstrap interval."""
-    point, ci = _bootstrap(_paired_arrays(method, reference, tasks), tasks, n_boot, np.random.default_rng(seed))
+    shared = {t: _shared_episodes(method, t) for t in tasks}
+    point, ci = _bootstrap(_paired_arrays(method, reference, tasks), tasks, n_boot, np.random.default_rng(seed),
+                           shared)
     return {"difference_pp": point, "ci_pp": ci}
 
 
 def mean_bootstrap(method: Outcomes, tasks: list[str], n_boot: int = 2000, seed: int = 0) -> dict:
     """Task-mean success (%) of one method with its 95 % bootstrap interval (seeds, then episodes)."""
-    point, ci = _bootstrap(_paired_arrays(method, None, tasks), tasks, n_boot, np.random.default_rng(seed))
+    shared = {t: _shared_episodes(method, t) for t in tasks}
+    point, ci = _bootstrap(_paired_arrays(method, None, tasks), tasks, n_boot, np.random.default_rng(seed), shared)
     return {"mean": point, "ci": ci}
 
 

@@ -23,6 +23,8 @@ ROWS = [
     ("Table I", "shuffled_context", "Shuffled context (control)"), ("Table I", "posthoc", "Post-hoc step"),
     ("Table I", "interv_bc", "Intervention BC"), ("Table I", "qgf", "QGF (outcome critic)"),
     ("Table I", "flowdagger", "FlowDAgger"), ("Table I", "prefflow", "**PreferenceFlow**"),
+    # an extension of the paper's objective: its own row, beside the paper's, never in its place
+    ("Table I", "prefflow_cross", "PreferenceFlow + cross-state negatives (extension)"),
     ("Table II", "no_cap@fixed", "Without gradient cap, fixed λ"),
     ("Table II", "no_cap@adjusted", "Without gradient cap, adjusted λ"),
     ("Table II", "no_zero@fixed", "Without zero-gradient, fixed λ"),
@@ -77,11 +79,18 @@ def combine(runs: list[dict], paired: bool = True, sources: list[str] | None = N
             cells = [run["methods"][key].get(task) for run in runs]
             if any(c is None for c in cells):
                 break
-            successes, episodes = sum(c["successes"] for c in cells), sum(c["episodes"] for c in cells)
+            # A method no training seed touches (the frozen shipped base; a control built from seed-independent
+            # pairs) replays the same episodes in every seed: pooling those copies would narrow the interval as if
+            # they were new trials, so they count once.
+            repeated = cells[0].get("outcomes") is not None and all(c.get("outcomes") == cells[0]["outcomes"]
+                                                                    for c in cells[1:])
+            pooled = cells[:1] if repeated else cells
+            successes, episodes = sum(c["successes"] for c in pooled), sum(c["episodes"] for c in pooled)
             lo, hi = wilson_interval(successes, episodes)
             per_task[task] = {"per_seed": [100 * c["success_rate"] for c in cells],
                               "pooled": {"successes": successes, "episodes": episodes,
-                                         "rate": 100 * successes / episodes, "ci": [100 * lo, 100 * hi]}}
+                                         "rate": 100 * successes / episodes, "ci": [100 * lo, 100 * hi],
+                                         "same_episodes_in_every_seed": repeated}}
         else:
             seed_means = [sum(per_task[t]["per_seed"][i] for t in tasks) / len(tasks) for i in range(len(runs))]
             methods[key] = {"tasks": per_task, "mean_per_seed": seed_means,
@@ -211,13 +220,17 @@ def data_curve(runs: list[dict], tasks: list[str]) -> dict:
     return {"sizes": sizes, "mean_success_per_seed": per_seed}
 
 
-def to_markdown(combined: dict, sources: list[str]) -> str:
+def to_markdown(combined: dict, sources: list[str], command: str | None = None) -> str:
     seeds, tasks = combined["seeds"], combined["tasks"]
     slash = " / ".join(f"s{s}" for s in seeds)
     md = [f"# Simulated reproduction over {len(seeds)} training seeds ({', '.join(map(str, seeds))})", "",
           "Each cell: success % per seed (" + slash + "), then the pooled rate over every seed's trials with its "
-          "95 % Wilson interval. Mean: the task average per seed, then the average over seeds.", "",
+          "95 % Wilson interval. Mean: the task average per seed, then the average over seeds. †: every seed "
+          "replayed the same episodes with the same outcomes (no training seed reaches this method), so they are "
+          "pooled once.", "",
           "Sources: " + ", ".join(f"`{s}`" for s in sources), ""]
+    if command:
+        md += ["Made by:", "", f"    {command}", ""]
     if combined.get("tasks_left_out"):
         md += [f"Tasks not in every run, left out: {', '.join(combined['tasks_left_out'])}.", ""]
     current = None
@@ -234,7 +247,8 @@ def to_markdown(combined: dict, sources: list[str]) -> str:
             c = row["tasks"][task]
             lo, hi = c["pooled"]["ci"]
             cells.append(" / ".join(f"{v:.0f}" for v in c["per_seed"])
-                         + f" → {c['pooled']['rate']:.0f} [{lo:.0f}, {hi:.0f}]")
+                         + f" → {c['pooled']['rate']:.0f} [{lo:.0f}, {hi:.0f}]"
+                         + (" †" if c["pooled"].get("same_episodes_in_every_seed") else ""))
         md.append(f"| {label} | " + " | ".join(cells) + " | "
                   + " / ".join(f"{m:.1f}" for m in row["mean_per_seed"]) + f" | {row['mean']:.1f} |")
     md += paired_markdown(combined)
@@ -259,9 +273,12 @@ def paired_markdown(combined: dict) -> list[str]:
     tasks = combined["tasks"]
     labels = {key: label for _, key, label in ROWS}
     md = ["", "## Paired against PreferenceFlow", "",
-          "Task-mean success with a 95 % bootstrap interval (training seeds, then episodes within each seed and task "
-          "resampled); the paired difference (method − PreferenceFlow, pp) with the same interval; the exact McNemar "
-          "p-value per task over every seed's pairs (method-only / PreferenceFlow-only successes in brackets).", "",
+          "Task-mean success with a 95 % bootstrap interval (training seeds resampled, then each task's evaluation "
+          "episodes; every seed ran the same episode list, so an episode is drawn once for all seeds); the paired "
+          "difference (method − PreferenceFlow, pp) with the same interval; the exact McNemar p-value per task over "
+          "every seed's pairs (method-only / PreferenceFlow-only successes in brackets). The seeds share their "
+          "episodes, so their pairs are not independent and a pooled McNemar p-value is optimistic; the bootstrap "
+          "interval is the one to read.", "",
           "| Method | Mean [95 % CI] | Δ vs PreferenceFlow [95 % CI] | " + " | ".join(f"McNemar {t}" for t in tasks)
           + " |", "|" + "---|" * (len(tasks) + 3)]
     for key, row in stats["methods"].items():
@@ -296,7 +313,9 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as err:
         parser.error(str(err))
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(to_markdown(combined, [str(p) for p in args.results]))
+    command = " ".join(["python -m lerobot_prefflow.experiments.seeds", *map(str, args.results), f"--out {args.out}",
+                        *(["--no-paired"] if args.no_paired else [])])
+    args.out.write_text(to_markdown(combined, [str(p) for p in args.results], command))
     args.out.with_suffix(".json").write_text(json.dumps(combined, indent=2))
     print(f"combined {len(runs)} seeds: {args.out}")
     return 0
