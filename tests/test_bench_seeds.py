@@ -180,3 +180,12 @@ def test_episodes_every_seed_replays_identically_are_pooled_once(tmp_path):
     assert ours["episodes"] == 100 and not ours["same_episodes_in_every_seed"]
     text = seeds.to_markdown(combined, ["a", "b"])
     assert "| Frozen pi05_small | 60 / 60 → 60 [46, 72] † |" in text
+
+
+def test_a_run_written_before_a_setting_existed_combines_with_one_that_has_its_default():
+    old, new = _run(0, {"usb": 45}), _run(1, {"usb": 35})
+    new["preset"]["base_overrides"] = []  # the default, written by a later version
+    assert seeds.combine([old, new])["seeds"] == [0, 1]
+    new["preset"]["base_overrides"] = ["policy.vision_width=64"]
+    with pytest.raises(ValueError, match="base_overrides"):
+        seeds.combine([old, new])

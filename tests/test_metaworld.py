@@ -240,6 +240,23 @@ def test_the_base_is_trained_at_the_image_size_the_env_renders(tmp_path):
     from lerobot_prefflow.experiments.metaworld_pipeline import MetaworldBenchmark
     from lerobot_prefflow.experiments.pipeline import Benchmark
 
-    fake = SimpleNamespace(preset=SimpleNamespace(image_size=96))
+    fake = SimpleNamespace(preset=SimpleNamespace(image_size=96, base_overrides=()))
     assert MetaworldBenchmark.base_train_args(fake) == ["--policy.image_resolution=[96,96]"]
     assert Benchmark.base_train_args(fake) == []  # the insertion sim's base keys and commands stay as they were
+    # `--set base_overrides=[...]` reaches the base's lerobot-train, in both simulators
+    fake.preset.base_overrides = ("policy.vision_patch_size=8",)
+    assert MetaworldBenchmark.base_train_args(fake) == ["--policy.image_resolution=[96,96]",
+                                                        "--policy.vision_patch_size=8"]
+    assert Benchmark.base_train_args(fake) == ["--policy.vision_patch_size=8"]
+
+
+def test_a_base_override_that_is_not_a_policy_flag_is_refused_naming_the_form():
+    from dataclasses import replace
+
+    from lerobot_prefflow.experiments.presets import PRESETS
+
+    assert replace(PRESETS["metaworld"], base_overrides=("policy.vision_width=64",)).base_overrides
+    with pytest.raises(ValueError, match=r"policy\.<field>=<value>"):
+        replace(PRESETS["metaworld"], base_overrides=("--policy.vision_width=64",))
+    with pytest.raises(ValueError, match="base_overrides"):
+        replace(PRESETS["metaworld"], base_overrides=("steps=5",))

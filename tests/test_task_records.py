@@ -35,6 +35,12 @@ def test_a_record_keeps_the_results_its_stages_and_videos_and_is_read_only_for_t
     assert load_task_record(docs, dataclasses.replace(TOY, training_seeds=(1,)), "usb") is None
     assert load_task_record(docs, dataclasses.replace(TOY, val_episodes=TOY.val_episodes + 1), "usb") is None
     assert load_task_record(docs, TOY, "sata") is None
+    # a record written before a setting existed ran with its default: still this preset's, unless the setting moved
+    old = json.loads(path.read_text())
+    del old["preset"]["base_overrides"]
+    path.write_text(json.dumps(old))
+    assert load_task_record(docs, TOY, "usb") is not None
+    assert load_task_record(docs, dataclasses.replace(TOY, base_overrides=("policy.vision_width=64",)), "usb") is None
     record_path(docs, "sata").write_text("{ torn")  # an unreadable record is rebuilt, not an error
     assert load_task_record(docs, TOY, "sata") is None
 

@@ -109,7 +109,7 @@ class MetaworldBenchmark(Benchmark):
     def base_train_args(self) -> list[str]:
         # The base sees the images at the preset's size: without this its config's 64 × 64 would resize them back.
         s = self.preset.image_size
-        return [f"--policy.image_resolution=[{s},{s}]"]
+        return [f"--policy.image_resolution=[{s},{s}]", *Benchmark.base_train_args(self)]
 
     def _task_dir(self, task: str, deployed: bool = True) -> Path:
         return self.workdir / task  # one simulator setting per task: no split folders

@@ -76,9 +76,10 @@ class Benchmark:
     base_config = BASE_CONFIG  # the base's lerobot-train config (another simulator's subclass has its own)
 
     def base_train_args(self) -> list[str]:
-        """`lerobot-train` flags for the base beyond its config file, from the preset (none for the insertion sim,
-        whose config holds everything; a simulator whose preset sets what the base sees overrides this)."""
-        return []
+        """`lerobot-train` flags for the base beyond its config file, from the preset: its `base_overrides` (none in
+        the insertion sim's presets, whose config holds everything; a simulator whose preset sets what the base
+        sees adds to this)."""
+        return [f"--{o}" for o in getattr(self.preset, "base_overrides", ())]
     supported_controls = ("constant", "shuffled_context")  # Table IV's controls `Preset.controls` runs here
 
     def __init__(self, preset: Preset, workdir: Path, force: tuple[str, ...] = (),

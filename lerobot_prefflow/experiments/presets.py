@@ -3,7 +3,8 @@
 from __future__ import annotations
 
 import json
-from dataclasses import asdict, dataclass, field
+import re
+from dataclasses import MISSING, asdict, dataclass, field, fields
 
 
 @dataclass(frozen=True)
@@ -82,7 +83,17 @@ class Preset:
     # (None: to the episode's end, as FlowDAgger's handler).
     takeover_threshold: float = 0.5
     takeover_hold_steps: int | None = None
+    # `lerobot-train` settings of the base beyond its config file, each `policy.<field>=<value>` (e.g.
+    # `--set 'base_overrides=["policy.vision_patch_size=8"]'`): a change to what the base sees or learns, chosen on
+    # validation seeds, without a config file of its own. The base stage is rebuilt when they change.
+    base_overrides: tuple[str, ...] = ()
     extra: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        bad = [o for o in self.base_overrides if not re.fullmatch(r"policy\.[A-Za-z_][\w.]*=.+", str(o))]
+        if bad:
+            raise ValueError(f"base_overrides {bad}: each must be `policy.<field>=<value>`, a lerobot-train flag "
+                             "without its leading `--`, e.g. policy.vision_patch_size=8")
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -127,14 +138,22 @@ PRESETS["main"] = Preset(**{**PRESETS["paper"].to_dict(), "name": "main", "tasks
                             "val_episodes": 10, "expected_minutes": 60})
 
 
+def preset_defaults() -> dict:
+    """Every `Preset` setting's default, as a results file holds it (tuples as lists). A results file or task record
+    written before a setting existed ran with its default: fill them in before comparing presets."""
+    out = {f.name: f.default if f.default is not MISSING else f.default_factory()
+           for f in fields(Preset) if f.default is not MISSING or f.default_factory is not MISSING}
+    return json.loads(json.dumps(out))
+
+
 def with_overrides(preset: Preset, settings: list[str]) -> Preset:
     """`preset` with `KEY=VALUE` settings (JSON values; lists become tuples), e.g. a smaller run of the same stages."""
-    fields = set(preset.to_dict()) - {"name"}
+    settable = set(preset.to_dict()) - {"name"}
     changes = {}
     for setting in settings:
         key, sep, value = setting.partition("=")
-        if not sep or key not in fields:
-            raise ValueError(f"--set {setting!r}: give KEY=VALUE with KEY one of {', '.join(sorted(fields))}")
+        if not sep or key not in settable:
+            raise ValueError(f"--set {setting!r}: give KEY=VALUE with KEY one of {', '.join(sorted(settable))}")
         try:
             parsed = json.loads(value)
         except json.JSONDecodeError:

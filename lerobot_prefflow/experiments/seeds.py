@@ -15,6 +15,7 @@ import sys
 from pathlib import Path
 
 from .paired import compare, outcomes_of
+from .presets import preset_defaults
 from .stats import wilson_interval
 
 # (table, row key, label) in the paper's order; rows a run does not have are left out.
@@ -44,8 +45,10 @@ def _seed(results: dict) -> int:
 
 def check_comparable(runs: list[dict]) -> None:
     """Raise unless the runs share every preset setting but the seed and tasks, have distinct seeds and a task."""
+    defaults = preset_defaults()  # a setting added after a run was written is that run's default, not a difference
+
     def protocol(run: dict) -> dict:
-        return {k: v for k, v in run["preset"].items() if k not in ("training_seeds", "name", "tasks")}
+        return {k: v for k, v in {**defaults, **run["preset"]}.items() if k not in ("training_seeds", "name", "tasks")}
 
     first = protocol(runs[0])
     for run in runs[1:]:

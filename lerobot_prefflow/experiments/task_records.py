@@ -16,7 +16,7 @@ import shutil
 from pathlib import Path
 
 from .. import atomic
-from .presets import Preset
+from .presets import Preset, preset_defaults
 from .report import code_version
 
 RECORDS = "tasks"
@@ -33,8 +33,9 @@ def _plain(value):
 
 
 def _task_settings(preset: dict) -> dict:
-    """What a task's results depend on: the preset less its task list (a run of a subset reuses the others' records)."""
-    return {k: v for k, v in _plain(preset).items() if k != "tasks"}
+    """What a task's results depend on: the preset less its task list (a run of a subset reuses the others' records);
+    a setting the record predates counts as its default."""
+    return {k: v for k, v in {**preset_defaults(), **_plain(preset)}.items() if k != "tasks"}
 
 
 def save_task_record(docs: Path, preset: Preset, task: str, result: dict, stage_seconds: dict,
