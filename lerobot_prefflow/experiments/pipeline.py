@@ -79,7 +79,7 @@ class Benchmark:
         """`lerobot-train` flags for the base beyond its config file, from the preset: its `base_overrides` (none in
         the insertion sim's presets, whose config holds everything; a simulator whose preset sets what the base
         sees adds to this)."""
-        return [f"--{o}" for o in getattr(self.preset, "base_overrides", ())]
+        return [f"--{o}" for o in self.preset.base_overrides]
     supported_controls = ("constant", "shuffled_context")  # Table IV's controls `Preset.controls` runs here
 
     def __init__(self, preset: Preset, workdir: Path, force: tuple[str, ...] = (),
